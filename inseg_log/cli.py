@@ -26,6 +26,7 @@ COMMANDS = (
     "eval",
     "bench",
     "batch",
+    "inspect-graph",
 )
 
 
@@ -44,9 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     for name in COMMANDS:
         try:
-            module = importlib.import_module(f"inseg_log.commands.{name}")
+            module = importlib.import_module(f"inseg_log.commands.{name.replace('-', '_')}")
         except ModuleNotFoundError as exc:
-            if exc.name == f"inseg_log.commands.{name}":
+            if exc.name == f"inseg_log.commands.{name.replace('-', '_')}":
                 continue
             raise
         doc = (module.__doc__ or name).strip().splitlines()[0]
