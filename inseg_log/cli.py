@@ -26,6 +26,7 @@ COMMANDS = (
     "eval",
     "bench",
     "batch",
+    "bench_slam",
     "inspect-graph",
 )
 
@@ -51,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         doc = (module.__doc__ or name).strip().splitlines()[0]
-        command = sub.add_parser(name, help=doc, description=doc)
+        command = sub.add_parser(name.replace("_", "-"), help=doc, description=doc)
         module.add_arguments(command)
         command.set_defaults(handler=module.run)
     return parser
