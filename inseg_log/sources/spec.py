@@ -4,6 +4,7 @@ synthetic                       the embedded default: a procedural room (seed 0)
 synthetic:seed=3,frames=100     options of SyntheticConfig
 tum:PATH  icl:PATH  7scenes:PATH
 mcap:PATH                       a ROS 2 bag, a Foxglove recording, or our own recording
+nyuv2:PATH.mat[,split=test]  sunrgbd:PATH  scannet:PATH   labelled datasets (sources/labelled.py)
 realsense[:serial=...]          an Intel RealSense camera (live)
 """
 
@@ -18,6 +19,7 @@ from inseg_log.errors import ConfigError, InputError
 from inseg_log.sources.errors import SourceError
 
 KINDS = ("synthetic", "tum", "icl", "7scenes", "mcap", "realsense")
+KINDS += ("nyuv2", "sunrgbd", "scannet")  # labelled datasets: inseg_log.sources.labelled
 
 
 def parse_spec(spec: str) -> tuple[str, str | None, dict[str, Any]]:
@@ -100,6 +102,10 @@ def _open(
         from inseg_log.sources.mcap_input import open_mcap_source
 
         return open_mcap_source(Path(path), width=width, height=height, **options)
+    if kind in ("nyuv2", "sunrgbd", "scannet"):
+        from inseg_log.sources.labelled import open_labelled
+
+        return open_labelled(kind, Path(path), width=width, height=height, **options)
     from inseg_log.sources import datasets
 
     cls = {
