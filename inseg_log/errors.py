@@ -37,3 +37,43 @@ class OutputExistsError(InsegError):
 
 class SchemaMismatchError(RecordingError):
     """A recording's message schema differs from this version's."""
+
+
+class OutputError(InsegError):
+    """An output that cannot be written (permissions, read-only or full disk, a directory).
+
+    Exit 1: the input was fine, the run failed.
+    """
+
+
+class SameFileError(InsegError):
+    """An output path that is the input file (after resolving links): never overwritten."""
+
+    exit_code = 2
+
+
+class RecordFailedError(InsegError):
+    """A recording stopped by an error; what was recorded so far is kept (see ``kept``)."""
+
+    def __init__(self, message: str, kept: str | None = None, exit_code: int = 1) -> None:
+        super().__init__(message)
+        self.kept = kept
+        self.exit_code = exit_code
+
+
+class FrameSkipped(InsegError):
+    """A stage could not process one frame (no valid depth, no segments): the frame is recorded
+    as skipped with this reason, the recording goes on."""
+
+    def __init__(self, stage: str, reason: str) -> None:
+        super().__init__(f"{stage}: {reason}")
+        self.stage = stage
+        self.reason = reason
+
+
+def os_error_line(exc: OSError, what: str = "") -> str:
+    """One line for an OSError: ``what: PATH: strerror`` (no errno tuple, no traceback)."""
+    reason = exc.strerror or type(exc).__name__
+    name = exc.filename
+    parts = [p for p in (what, str(name) if name else "", reason) if p]
+    return ": ".join(parts)

@@ -14,7 +14,7 @@ from typing import Any
 
 from inseg_log.arrays import header, pack_array
 from inseg_log.camera import SOURCE_TOPICS
-from inseg_log.errors import ConfigError, RecordingError
+from inseg_log.errors import ConfigError, FrameSkipped, RecordingError
 from inseg_log.schemas.inseg.v1.common_pb2 import NamedArray
 from inseg_log.schemas.inseg.v1.pipeline_pb2 import StageTiming, StateSnapshot
 from inseg_log.stage import Channel, FrameContext, RunContext, Stage
@@ -203,7 +203,10 @@ class Pipeline:
             if topic in available:
                 view[topic] = available[topic]
         wall0, cpu0 = time.perf_counter(), time.thread_time()
-        outputs = stage.step(frame, view)
+        try:
+            outputs = stage.step(frame, view)
+        except ValueError as exc:  # a frame this stage cannot process (no depth, no segments)
+            raise FrameSkipped(stage.name, str(exc).splitlines()[0] if str(exc) else "") from exc
         cpu_ms = (time.thread_time() - cpu0) * 1e3
         wall_ms = (time.perf_counter() - wall0) * 1e3
         declared = {c.topic for c in stage.outputs}

@@ -13,14 +13,19 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from queue import Full, Queue
 from typing import Any, Protocol
 
+import numpy as np
+
 from inseg_log.arrays import header
 from inseg_log.camera import SOURCE_CHANNELS, frame_messages
+from inseg_log.errors import FrameSkipped, InsegError, RecordFailedError
 from inseg_log.frame import Frame
+from inseg_log.frame_timing import frame_timing_metadata
 from inseg_log.manifest import (
     MANIFEST_METADATA,
     SUMMARY_METADATA,
@@ -56,7 +61,15 @@ class RecordSummary:
     bytes: int = 0
     channels: list[str] = field(default_factory=list)
     interrupted: bool = False
+    #: The signal that stopped the recording (SIGINT, SIGTERM), 0 when none.
+    signal: int = 0
+    #: The error that stopped the recording (one line), "" when none.
+    failed: str = ""
+    #: (frame, "stage: reason") of frames a stage could not process (recorded as skipped).
+    failed_frames: list[tuple[int, str]] = field(default_factory=list)
     stage_ms: dict[str, list[float]] = field(default_factory=dict)
+    #: Wall ms of each processed frame (pipeline and writing; the first one is the warm-up).
+    frame_ms: list[float] = field(default_factory=list)
 
     @property
     def ms_per_frame(self) -> float:
@@ -174,11 +187,27 @@ class Recorder:
             else:
                 self.summary.skipped += 1
 
-    def _process(self, ctx: FrameContext, inputs: dict[str, Any]) -> FrameResult:
+    def _process(self, ctx: FrameContext, inputs: dict[str, Any]) -> FrameResult | None:
         """Run the pipeline on one frame and write its outputs, then its processed status (a
-        frame interrupted half-way is recorded as skipped instead, see ``run_all``)."""
+        frame interrupted half-way is recorded as skipped instead, see ``run_all``).
+
+        A frame a stage cannot process (``FrameSkipped``: no valid depth, no segments) is
+        recorded as skipped with the stage's reason, and every stateful stage is put back to
+        its state before the frame, as if the frame had never been offered (a replay, which
+        processes only processed frames, then reproduces the run). Returns None for it.
+        """
         self._in_flight = ctx
-        result = self.pipeline.process(ctx, inputs)
+        frame_t0 = time.perf_counter()
+        before = self._state_before_frame()
+        try:
+            result = self.pipeline.process(ctx, inputs)
+        except FrameSkipped as exc:
+            for stage in self.pipeline.stateful_stages():
+                stage.restore(before[stage.name])
+            self._in_flight = None
+            self._write_status(ctx, processed=False, reason=f"stage {exc}"[:500])
+            self.summary.failed_frames.append((ctx.index, str(exc)))
+            return None
         recorded = self._recorded_topics
         self._processed_count += 1
         interval = self.config.recorder.snapshot_interval
@@ -200,12 +229,21 @@ class Recorder:
                 self.summary.stage_ms.setdefault(name, []).append(run.wall_ms)
         self._in_flight = None
         self._write_status(ctx, processed=True)
+        self.summary.frame_ms.append((time.perf_counter() - frame_t0) * 1e3)
         return result
+
+    def _state_before_frame(self) -> dict[str, dict[str, np.ndarray]]:
+        """A private copy of every stateful stage's state (restored when a frame is skipped)."""
+        return {
+            stage.name: {k: np.array(v, copy=True) for k, v in stage.snapshot().items()}
+            for stage in self.pipeline.stateful_stages()
+        }
 
     # -- running ---------------------------------------------------------------------------
     def _on_signal(self, signum: int, frame: Any) -> None:
         if self._stop.is_set() and signum == signal.SIGINT:
             raise KeyboardInterrupt  # second Ctrl-C: stop now
+        self.summary.signal = self.summary.signal or signum
         self._stop.set()
 
     def run_all(self) -> RecordSummary:
@@ -213,12 +251,20 @@ class Recorder:
 
         The first SIGINT or SIGTERM asks the loop to stop after the current frame (so no message
         is cut in half); a second SIGINT interrupts at once.
+
+        Any other error (a source that cannot be read, a stage failure, a full disk) stops the
+        recording but keeps what it holds: the file is finished under its final name with every
+        frame written so far (the frame being processed recorded as skipped, with the error as
+        its reason), or, when the file itself cannot be written any more, ``<out>.partial`` is
+        left cut after its last complete chunk for ``inseg-log recover``. Then
+        ``RecordFailedError`` (one line naming the kept file) is raised.
         """
         previous: dict[int, Any] = {}
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 previous[sig] = signal.signal(sig, self._on_signal)
         t0 = time.perf_counter()
+        failure: BaseException | None = None
         try:
             if self.live:
                 self._run_live()
@@ -226,39 +272,74 @@ class Recorder:
                 self._run_offline()
         except (KeyboardInterrupt, _Terminate):
             self._stop.set()
-        except BaseException:
-            try:
-                self.pipeline.close()
-            finally:
-                self.writer.abort()
-            raise
+        except BaseException as exc:
+            failure = exc
         finally:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
+        if failure is not None:
+            self._fail(failure, t0)
         self.summary.interrupted = self._stop.is_set()
         if self._in_flight is not None:  # interrupted inside the pipeline: outputs incomplete
             self._write_status(self._in_flight, processed=False, reason="interrupted")
         try:
             self.pipeline.close()
-        except BaseException:
-            self.writer.abort()
-            raise
+        except BaseException as exc:
+            self._fail(exc, t0)
+        self._finish(t0)
+        return self.summary
+
+    def _finish(self, t0: float, failed: str = "") -> Path:
         self.summary.wall_s = time.perf_counter() - t0
-        self.writer.add_metadata(
-            SUMMARY_METADATA,
-            {
-                "frames": str(self.summary.frames),
-                "processed": str(self.summary.processed),
-                "skipped": str(self.summary.skipped),
-                "interrupted": str(self.summary.interrupted),
-            },
-        )
+        meta = {
+            "frames": str(self.summary.frames),
+            "processed": str(self.summary.processed),
+            "skipped": str(self.summary.skipped),
+            "interrupted": str(self.summary.interrupted),
+        }
+        meta.update(frame_timing_metadata(self.summary.frame_ms))  # per-frame median, warm-up
+        if failed:
+            meta["failed"] = failed
+        self.writer.add_metadata(SUMMARY_METADATA, meta)
         with self._lock:
             self._closed = True
             path = self.writer.finish()
         self.summary.bytes = path.stat().st_size
         self.summary.channels = [c.topic for c in self.channels]
-        return self.summary
+        return path
+
+    def _fail(self, failure: BaseException, t0: float) -> None:
+        """Keep what was recorded after ``failure``, then raise RecordFailedError."""
+        reason = _one_line(failure)
+        code = failure.exit_code if isinstance(failure, InsegError) else 1
+        self.summary.failed = reason
+        if self._in_flight is not None and self.writer.broken is None:
+            with suppress(Exception):
+                self._write_status(self._in_flight, processed=False, reason=f"failed: {reason}")
+            self._in_flight = None
+        with suppress(Exception):  # a second error while cleaning up must not hide the first
+            self.pipeline.close()
+        kept = self.summary.frames
+        if self.writer.broken is None:
+            try:
+                path = self._finish(t0, failed=reason)
+            except Exception:
+                path = None
+            if path is not None:
+                raise RecordFailedError(
+                    f"{reason}; recording stopped, {kept} frames kept in {path}",
+                    kept=str(path),
+                    exit_code=code,
+                ) from failure
+        with self._lock:
+            self._closed = True
+            partial = self.writer.keep_partial()
+        raise RecordFailedError(
+            f"{reason}; recording stopped, the frames written so far are in {partial}: "
+            f"run `inseg-log recover {partial} -o FIXED.mcap`",
+            kept=str(partial),
+            exit_code=code,
+        ) from failure
 
     def _run_offline(self) -> None:
         for frame in _prefetched(self.source, depth=2):
@@ -266,7 +347,7 @@ class Recorder:
                 break
             ctx, inputs = self._write_raw(frame)
             result = self._process(ctx, inputs)
-            if self.on_frame is not None:
+            if self.on_frame is not None and result is not None:
                 self.on_frame(ctx, inputs, result)
 
     def _run_live(self) -> None:
@@ -305,7 +386,7 @@ class Recorder:
                         break
                     ctx, inputs = slot.pop()
                 result = self._process(ctx, inputs)
-                if self.on_frame is not None:
+                if self.on_frame is not None and result is not None:
                     self.on_frame(ctx, inputs, result)
         finally:
             done.set()
@@ -356,6 +437,18 @@ def _prefetched(source: Iterable[Frame], depth: int) -> Iterator[Frame]:
     finally:
         stop.set()
         thread.join(timeout=5.0)
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception as one short line (OSErrors without their errno tuple)."""
+    if isinstance(exc, OSError):
+        from inseg_log.errors import os_error_line
+
+        return os_error_line(exc)
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    if isinstance(exc, InsegError):
+        return text or type(exc).__name__
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
 def record(source: Source, config: Any, out: Path, **kwargs: Any) -> RecordSummary:

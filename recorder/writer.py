@@ -10,7 +10,8 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -19,7 +20,7 @@ from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 from mcap_protobuf.schema import register_schema
 
-from inseg_log.errors import OutputExistsError
+from inseg_log.errors import OutputError, OutputExistsError, SameFileError, os_error_line
 from inseg_log.manifest import FRAME_INDEX_METADATA
 from inseg_log.stage import Channel
 
@@ -37,12 +38,50 @@ def partial_path(path: Path) -> Path:
     return path.with_name(path.name + ".partial")
 
 
-def check_output(path: Path, force: bool) -> None:
-    """Refuse to replace an existing output unless ``force``."""
+def same_file(a: Path, b: Path) -> bool:
+    """Whether ``a`` and ``b`` name the same file (after resolving links, or the same inode)."""
+    a, b = Path(a), Path(b)
+    try:
+        if a.resolve() == b.resolve():
+            return True
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def check_output(path: Path, force: bool, inputs: Sequence[Path | str] = ()) -> None:
+    """Refuse an output that is one of ``inputs`` (always, even with ``force``), a directory, or
+    an existing file unless ``force``; all with one line."""
+    path = Path(path)
+    for source in inputs:
+        if source is not None and same_file(path, Path(source)):
+            raise SameFileError(
+                f"{path} is the input {source}: choose another output (inputs are never "
+                "overwritten, not even with --force)"
+            )
+    if path.is_dir():
+        raise OutputExistsError(f"{path} is a directory; give a file name")
     if path.exists() and not force:
         raise OutputExistsError(f"{path} exists; pass --force to overwrite it")
-    if path.exists() and path.is_dir():
-        raise OutputExistsError(f"{path} is a directory")
+    parent = path.parent if str(path.parent) else Path(".")
+    if parent.exists() and not parent.is_dir():
+        raise OutputError(f"cannot write {path}: {parent} is not a directory")
+
+
+def temporary_path(path: Path) -> Path:
+    """A sibling name for writing ``path`` before it is renamed into place."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+
+
+def open_output(path: Path) -> BinaryIO:
+    """Create ``path`` (and its folder) for writing; OutputError with one line on failure."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return open(path, "wb")
+    except OSError as exc:
+        raise OutputError(os_error_line(exc, "cannot write")) from None
 
 
 class RecordingWriter:
@@ -67,16 +106,19 @@ class RecordingWriter:
     ) -> None:
         self.path = Path(path)
         check_output(self.path, force)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = partial_path(self.path)
-        self._file: BinaryIO = open(self._tmp, "wb")  # noqa: SIM115 - closed in finish/abort
+        self._file: BinaryIO = open_output(self._tmp)
+        self._good_offset = 0  # end of the last record known to be written completely
+        #: Set once a write failed: the file's tail is unknown, nothing more may be written.
+        self.broken: OSError | None = None
         self._mcap = McapWriter(
             self._file,
             chunk_size=chunk_size,
             compression=_COMPRESSION[compression],
             enable_crcs=True,
         )
-        self._mcap.start(profile=PROFILE, library=f"inseg-log {_version()}")
+        with self._guard():
+            self._mcap.start(profile=PROFILE, library=f"inseg-log {_version()}")
         self._channel_ids: dict[str, int] = {}
         self._schema_of: dict[str, str] = {}
         for channel in channels:
@@ -95,10 +137,11 @@ class RecordingWriter:
             if self._schema_of[topic] != name:
                 raise ValueError(f"topic {topic} already registered as {self._schema_of[topic]}")
             return
-        schema_id = register_schema(self._mcap, schema)
-        self._channel_ids[topic] = self._mcap.register_channel(
-            topic=topic, message_encoding=MessageEncoding.Protobuf, schema_id=schema_id
-        )
+        with self._guard():
+            schema_id = register_schema(self._mcap, schema)
+            self._channel_ids[topic] = self._mcap.register_channel(
+                topic=topic, message_encoding=MessageEncoding.Protobuf, schema_id=schema_id
+            )
         self._schema_of[topic] = name
 
     def write(self, topic: str, frame: int, stamp_ns: int, message: Any) -> None:
@@ -114,20 +157,34 @@ class RecordingWriter:
 
     def write_bytes(self, topic: str, frame: int, stamp_ns: int, data: bytes) -> None:
         """Write an already serialized message of a registered topic (used to copy channels)."""
-        self._mcap.add_message(
-            channel_id=self._channel_ids[topic],
-            log_time=stamp_ns,
-            publish_time=stamp_ns,
-            sequence=frame & 0xFFFFFFFF,
-            data=data,
-        )
+        with self._guard():
+            self._mcap.add_message(
+                channel_id=self._channel_ids[topic],
+                log_time=stamp_ns,
+                publish_time=stamp_ns,
+                sequence=frame & 0xFFFFFFFF,
+                data=data,
+            )
         if topic == INDEX_TOPIC:
             self._frames.setdefault(frame, stamp_ns)
         self.bytes_payload += len(data)
         self.messages += 1
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
-        self._mcap.add_metadata(name, data)
+        with self._guard():
+            self._mcap.add_metadata(name, data)
+
+    @contextmanager
+    def _guard(self) -> Iterator[None]:
+        """Turn an OSError of the file (disk full, I/O error) into one OutputError and mark the
+        writer broken; refuse to write after a failure (the file's tail is unknown)."""
+        if self.broken is not None:
+            raise OutputError(f"cannot write {self._tmp}: an earlier write failed")
+        try:
+            yield
+        except OSError as exc:
+            self.broken = exc
+            raise OutputError(f"cannot write {self._tmp}: {exc.strerror or exc}") from None
 
     def end_frame(self) -> None:
         """Flush a pending chunk when it is older than the flush interval."""
@@ -138,27 +195,49 @@ class RecordingWriter:
 
     def flush(self) -> None:
         """Close the current chunk and hand the bytes to the OS."""
-        self._mcap.flush()
+        with self._guard():
+            self._mcap.flush()
+            self._file.flush()
+            self._good_offset = self._file.tell()
 
     def finish(self) -> Path:
         """Write the index and footer, and move the file to its final name."""
         if self._open:
             index = json.dumps(sorted(self._frames.items()), separators=(",", ":"))
-            self._mcap.add_metadata(FRAME_INDEX_METADATA, {"json": index})
-            self._mcap.finish()
-            self._file.flush()
-            os.fsync(self._file.fileno())
-            self._file.close()
-            os.replace(self._tmp, self.path)
+            with self._guard():
+                self._mcap.add_metadata(FRAME_INDEX_METADATA, {"json": index})
+                self._mcap.finish()
+                self._file.flush()
+                os.fsync(self._file.fileno())
+                self._file.close()
+                os.replace(self._tmp, self.path)
             self._open = False
         return self.path
 
-    def abort(self) -> None:
-        """Stop writing and delete the partial file."""
+    @property
+    def partial(self) -> Path:
+        """The file being written (``<path>.partial``)."""
+        return self._tmp
+
+    def keep_partial(self) -> Path:
+        """After a failed write: close the file, cut it after the last completely written chunk
+        (so ``inseg-log recover`` reads it all) and leave it in place. Never raises OSError."""
         if self._open:
-            self._file.close()
-            self._tmp.unlink(missing_ok=True)
             self._open = False
+            with suppress(OSError):  # the buffered tail could not be written either
+                self._file.close()
+            with suppress(OSError):
+                if self._good_offset:
+                    os.truncate(self._tmp, self._good_offset)
+        return self._tmp
+
+    def abort(self) -> None:
+        """Stop writing and delete the partial file (never raises OSError)."""
+        if self._open:
+            self._open = False
+            with suppress(OSError):
+                self._file.close()
+            self._tmp.unlink(missing_ok=True)
 
 
 def _version() -> str:

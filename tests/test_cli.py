@@ -180,7 +180,8 @@ def test_signal_finalizes_a_valid_file(sig: signal.Signals, tmp_path: Path,
         _, stderr = proc.communicate(timeout=120)
     finally:
         proc.kill()
-    assert proc.returncode == 0, stderr
+    # Ctrl-C is how a live recording ends (0); SIGTERM reports 128 + 15 like a shell does
+    assert proc.returncode == (143 if sig == signal.SIGTERM else 0), stderr
     assert "Traceback" not in stderr
     with Recording.open(out) as rec:
         assert rec.channels["/camera/color"].message_count >= 2

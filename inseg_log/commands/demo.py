@@ -59,4 +59,6 @@ def run(args: argparse.Namespace) -> int:
         summary = recorder.run_all()
     print_summary(summary)
     print(f"next: inseg-log info {args.output}  |  inseg-log view {args.output} --save demo.rrd")
+    if summary.signal == 15:  # SIGTERM: 128 + 15, as a shell reports it
+        return 143
     return 130 if summary.interrupted else 0

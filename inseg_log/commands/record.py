@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import signal
 from pathlib import Path
 
 from inseg_log.commands.common import add_config_options, command_line, config_from_args
 from inseg_log.commands.progress import FrameProgress, print_summary
-from inseg_log.sources.spec import open_source
+from inseg_log.errors import ConfigError
+from inseg_log.sources.spec import open_source, parse_spec
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,7 +43,10 @@ def run(args: argparse.Namespace) -> int:
     from inseg_log.recorder.writer import check_output
 
     config = config_from_args(args)
-    check_output(args.output, args.force)
+    if args.frames is not None and args.frames < 1:
+        raise ConfigError(f"--frames must be >= 1, got {args.frames}")
+    _, source_path, _ = parse_spec(args.source)
+    check_output(args.output, args.force, inputs=[source_path] if source_path else [])
     source = open_source(
         args.source,
         config.camera.width,
@@ -82,6 +87,10 @@ def run(args: argparse.Namespace) -> int:
             if viewer is not None:
                 viewer.close()
     print_summary(summary)
+    if args.frames is not None and summary.frames < args.frames and not summary.interrupted:
+        print(f"  the source ended after {summary.frames} frames (--frames {args.frames})")
+    if summary.signal == signal.SIGTERM:
+        return 143  # 128 + SIGTERM, as a shell reports a terminated process
     if summary.interrupted:
         return 0 if live else 130
     return 0

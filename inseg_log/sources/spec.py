@@ -86,8 +86,8 @@ def _open(
         from inseg_log.config import format_validation_error
         from inseg_log.sources.synthetic import SyntheticConfig, SyntheticSource
 
-        if frames is not None:
-            options["frames"] = frames
+        if frames is not None:  # the first N frames: never more than the source has
+            options["frames"] = min(frames, int(options.get("frames", frames)))
         try:
             config = SyntheticConfig(width=width, height=height, **options)
         except ValidationError as exc:

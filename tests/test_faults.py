@@ -1,0 +1,217 @@
+"""Fault injection for the recorder: nothing recorded is lost, nothing fails silently.
+
+Faults: a stage that cannot process a frame (skipped, never fatal), a stage that crashes, a source
+that cannot be read mid-sequence, a disk that fills up (ENOSPC injected into the writer's file).
+Ground truth is the tiny source itself (``TinySource``), never the recorder's own output.
+"""
+
+from __future__ import annotations
+
+import errno
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from pydantic import BaseModel, ConfigDict
+
+from inseg_log.arrays import header, pack_array, unpack_array
+from inseg_log.camera import COLOR, DEPTH
+from inseg_log.errors import RecordFailedError
+from inseg_log.recorder import writer as writer_module
+from inseg_log.recorder.record import Recorder
+from inseg_log.recorder.recover import recover
+from inseg_log.replayer.reader import Recording
+from inseg_log.schemas.inseg.v1.geometry_pb2 import Superpixels
+from inseg_log.stage import Channel, FrameContext, Stage
+
+from stages_for_tests import ColorMean, Combine, DepthSum, TinySource
+
+
+class PickyConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    empty_on: list[int] = []  # frames it "cannot process" (ValueError, like GOOD with 0 segments)
+    crash_on: list[int] = []  # frames it crashes on (RuntimeError: a bug, fatal)
+
+
+class Picky(Stage):
+    """Reads DepthSum's running total (so a stateful stage ran before it fails)."""
+
+    name = "picky"
+    config_model = PickyConfig
+    inputs = ("/test/depthsum",)
+    outputs = (Channel("/test/picky", Superpixels),)
+
+    def step(self, frame: FrameContext, inputs: Mapping[str, Any]) -> dict[str, Any]:
+        if frame.index in self.config.empty_on:
+            raise ValueError("n_labels must be >= 1, got 0")
+        if frame.index in self.config.crash_on:
+            raise RuntimeError("kernel exploded")
+        total = unpack_array(inputs["/test/depthsum"].superpixel_to_segment)
+        return {
+            "/test/picky": Superpixels(
+                header=header(frame.index, frame.stamp_ns), mean_lab=pack_array(total)
+            )
+        }
+
+
+TABLE = (ColorMean, DepthSum, Picky, Combine)
+
+
+def _config(*overrides: str) -> Any:
+    from inseg_log.config import build_config, pipeline_config_model
+
+    return build_config(overrides=overrides, model=pipeline_config_model(TABLE))
+
+
+def _recorder(path: Path, source: Any = None, *overrides: str) -> Recorder:
+    return Recorder(source or TinySource(6), _config(*overrides), path, stage_classes=TABLE)
+
+
+def _statuses(path: Path) -> dict[int, tuple[bool, str]]:
+    with Recording.open(path) as rec:
+        return {
+            m.frame: (m.message.processed, m.message.skip_reason)
+            for m in rec.messages(["/pipeline/frame"])
+        }
+
+
+def _depth_sums(frames: list[int]) -> dict[int, float]:
+    """Ground truth: DepthSum's running total over ``frames`` of TinySource(6), from the depth
+    as it travels on the wire (16UC1 millimetres)."""
+    from inseg_log.camera import decode_depth, frame_messages
+
+    depth = {f.index: decode_depth(frame_messages(f, "16UC1")[DEPTH]) for f in TinySource(6)}
+    total, out = 0.0, {}
+    for f in frames:
+        total += float(depth[f].sum(dtype=np.float64))
+        out[f] = total
+    return out
+
+
+def test_a_frame_a_stage_cannot_process_is_skipped_and_state_rolled_back(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    summary = _recorder(path, None, "picky.empty_on=[2]").run_all()
+    assert (summary.frames, summary.processed, summary.skipped) == (6, 5, 1)
+    status = _statuses(path)
+    assert status[2] == (False, "stage picky: n_labels must be >= 1, got 0")
+    assert all(status[f][0] for f in (0, 1, 3, 4, 5))
+    truth = _depth_sums([0, 1, 3, 4, 5])  # frame 2 never happened for the stateful stage
+    with Recording.open(path) as rec:
+        got = {
+            m.frame: float(unpack_array(m.message.superpixel_to_segment)[0])
+            for m in rec.messages(["/test/depthsum"])
+        }
+        assert rec.frames == list(range(6))  # the raw frame is kept
+    assert set(got) == {0, 1, 3, 4, 5}
+    for f, value in truth.items():
+        assert got[f] == pytest.approx(value, rel=1e-9)
+
+
+def test_a_crashing_stage_keeps_every_frame_before_it(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    with pytest.raises(RecordFailedError) as info:
+        _recorder(path, None, "picky.crash_on=[3]").run_all()
+    message = str(info.value)
+    assert "\n" not in message and "kernel exploded" in message and str(path) in message
+    assert info.value.exit_code == 1
+    assert not (tmp_path / "run.mcap.partial").exists()
+    status = _statuses(path)
+    assert [f for f, (ok, _) in status.items() if ok] == [0, 1, 2]
+    assert status[3] == (False, "failed: RuntimeError: kernel exploded")
+    with Recording.open(path) as rec:
+        assert rec.run_summary["failed"] == "RuntimeError: kernel exploded"
+
+
+class BrokenSource(TinySource):
+    """TinySource whose frame ``bad`` cannot be read (like an unreadable colour file)."""
+
+    def __init__(self, bad: int, frames: int = 6) -> None:
+        super().__init__(frames)
+        self.bad = bad
+
+    def __iter__(self):
+        for frame in super().__iter__():
+            if frame.index == self.bad:
+                raise PermissionError(errno.EACCES, "Permission denied", f"frame-{self.bad}.png")
+            yield frame
+
+
+def test_an_unreadable_source_frame_keeps_the_frames_before_it(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    with pytest.raises(RecordFailedError) as info:
+        _recorder(path, BrokenSource(bad=4)).run_all()
+    assert "frame-4.png: Permission denied" in str(info.value)
+    truth = [f.color for f in TinySource(4)]
+    with Recording.open(path) as rec:
+        assert rec.frames == [0, 1, 2, 3]
+        assert rec.processed_frames() == [0, 1, 2, 3]
+        from inseg_log.arrays import unpack_image
+
+        for m in rec.messages([COLOR]):
+            np.testing.assert_array_equal(unpack_image(m.message), truth[m.frame])
+
+
+class _FillingFile:
+    """A file that accepts ``room`` bytes, then fails every write with ENOSPC (a full disk)."""
+
+    def __init__(self, f: Any, room: int) -> None:
+        self._f, self.room = f, room
+
+    def write(self, data: bytes) -> int:
+        if len(data) > self.room:
+            self._f.write(bytes(data[: self.room]))  # a partial write, as a real disk does
+            self.room = 0
+            raise OSError(errno.ENOSPC, "No space left on device")
+        self.room -= len(data)
+        return self._f.write(data)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._f, name)
+
+
+@pytest.fixture
+def small_disk(monkeypatch: pytest.MonkeyPatch):
+    """Make the recorder's output file hold at most ``room`` bytes."""
+    real = writer_module.open_output
+
+    def install(room: int) -> None:
+        monkeypatch.setattr(writer_module, "open_output", lambda p: _FillingFile(real(p), room))
+
+    return install
+
+
+def test_a_full_disk_keeps_a_recoverable_partial(tmp_path: Path, small_disk) -> None:
+    path = tmp_path / "run.mcap"
+    small_disk(60_000)  # a few flushed chunks fit, the rest does not
+    source = TinySource(40)
+    with pytest.raises(RecordFailedError) as info:
+        Recorder(
+            source, _config("recorder.chunk_size=4000"), path, stage_classes=TABLE
+        ).run_all()
+    partial = tmp_path / "run.mcap.partial"
+    message = str(info.value)
+    assert "No space left on device" in message and str(partial) in message
+    assert "inseg-log recover" in message and "\n" not in message
+    assert partial.exists() and not path.exists()
+    report = recover(partial, tmp_path / "fixed.mcap")
+    assert not report.complete and report.frames >= 2
+    truth = {f.index: f.color for f in source}
+    from inseg_log.arrays import unpack_image
+
+    with Recording.open(tmp_path / "fixed.mcap") as rec:
+        assert rec.frames == list(range(len(rec.frames)))  # a prefix, no hole
+        for m in rec.messages([COLOR]):
+            np.testing.assert_array_equal(unpack_image(m.message), truth[m.frame])
+
+
+def test_record_cli_reports_the_kept_file_in_one_line(tmp_path: Path, cli) -> None:
+    out = tmp_path / "run.mcap"
+    bad = tmp_path / "ro"
+    bad.mkdir()
+    result = cli("record", "synthetic:frames=2", "-o", str(bad), "--no-progress")
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip().count("\n") == 0 and "directory" in result.stderr
+    assert "Traceback" not in result.stderr
+    assert not out.exists()
