@@ -4,6 +4,7 @@ synthetic                       the embedded default: a procedural room (seed 0)
 synthetic:seed=3,frames=100     options of SyntheticConfig
 tum:PATH  icl:PATH  7scenes:PATH
 mcap:PATH                       a ROS 2 bag, a Foxglove recording, or our own recording
+bag:PATH                        a ROS 1 bag (incl. RealSense SDK .bag) or ROS 2 bag (.mcap/.db3)
 nyuv2:PATH.mat[,split=test]  sunrgbd:PATH  scannet:PATH   labelled datasets (sources/labelled.py)
 realsense[:serial=...]          an Intel RealSense camera (live)
 """
@@ -18,7 +19,7 @@ import yaml
 from inseg_log.errors import ConfigError, InputError
 from inseg_log.sources.errors import SourceError
 
-KINDS = ("synthetic", "tum", "icl", "7scenes", "mcap", "realsense")
+KINDS = ("synthetic", "tum", "icl", "7scenes", "mcap", "bag", "realsense")
 KINDS += ("nyuv2", "sunrgbd", "scannet")  # labelled datasets: inseg_log.sources.labelled
 
 
@@ -98,9 +99,16 @@ def _open(
 
         return RealSenseSource(width=width, height=height, frames=frames, **options)
     assert path is not None
+    if kind == "bag":
+        from inseg_log.sources.bag_input import open_bag_source
+
+        return open_bag_source(Path(path), width=width, height=height, **options)
     if kind == "mcap":
+        from inseg_log.sources.bag_input import BagSource, sniff_format
         from inseg_log.sources.mcap_input import open_mcap_source
 
+        if Path(path).expanduser().exists() and sniff_format(path) in ("ros1", "ros2"):
+            return BagSource(Path(path), width=width, height=height, **options)  # by content
         return open_mcap_source(Path(path), width=width, height=height, **options)
     if kind in ("nyuv2", "sunrgbd", "scannet"):
         from inseg_log.sources.labelled import open_labelled
