@@ -44,6 +44,7 @@ from inseg_log.classes import CLASS_NAMES
 from inseg_log.errors import InputError
 from inseg_log.replayer import viewer_blueprint as bp
 from inseg_log.replayer.map_points import (
+    CLUSTER_ASSIGNMENTS,
     CLUSTER_IMAGE,
     MAP_TOPICS,
     RENDERED,
@@ -55,10 +56,17 @@ from inseg_log.replayer.map_points import (
     class_color_table,
     class_colors,
     id_colors,
-    segment_centroids,
     update_from_messages,
 )
 from inseg_log.replayer.reader import Recording
+from inseg_log.replayer.viewer_map import MapLogger, cluster_labels, segment_labels
+from inseg_log.replayer.viewer_serve import (
+    ServeOptions,
+    StartedServer,
+    confirm_listening,
+    make_server_sink,
+    resolve_port,
+)
 
 #: Entropy heat map range: 0 .. ln(9) nats (uniform over the 9 trained classes).
 ENTROPY_MAX = float(np.log(9.0))
@@ -70,9 +78,15 @@ class ViewerConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     map: PointMapConfig = Field(default_factory=PointMapConfig)
-    map_every: int = Field(10, ge=1, description="log the map every n-th frame (and the last)")
+    every: int = Field(
+        1, ge=1, description="log every n-th frame (merges and assignments of all frames apply)"
+    )
+    map_every: int = Field(10, ge=1, description="log the map every n-th logged frame (and last)")
     map_points: int = Field(
         60_000, gt=0, description="points of each map colouring logged at most (viewer fluidity)"
+    )
+    map_block: float = Field(
+        1.0, gt=0, description="edge of the map blocks re-logged only when they change, metres"
     )
     trajectory_points: int = Field(
         2_000, ge=2, description="vertices of a logged trajectory at most (evenly decimated)"
@@ -80,6 +94,22 @@ class ViewerConfig(BaseModel):
     centroid_min_points: int = Field(
         20, ge=1, description="voxels a segment needs for its centroid to be labelled"
     )
+    label_budget: int = Field(
+        30, ge=0, description="text labels in the 3D view at most (largest clusters first)"
+    )
+    segment_labels: bool = Field(
+        False, description="label every segment centroid instead of one label per cluster"
+    )
+    timeline: str = Field(
+        "auto",
+        pattern="^(auto|frame|source_time)$",
+        description="timeline shown first; auto: frame when the source has no real timestamps",
+    )
+
+
+#: Stamps before 2000-01-01 are relative (a source without timestamps, counting from 0 or from
+#: boot): the viewer then logs ``source_time`` as a duration from the first frame.
+ABSOLUTE_TIME_NS = 946_684_800 * 10**9
 
 
 # -- the mapping table -------------------------------------------------------------------------
@@ -319,10 +349,24 @@ def map_colourings(available: Iterable[str]) -> list[str]:
     return names
 
 
-def blueprint_for(available: Iterable[str], declared: Mapping[str, str]) -> Any:
+def blueprint_for(
+    available: Iterable[str], declared: Mapping[str, str], timeline: str | None = None
+) -> Any:
     """The default blueprint of a recording holding ``available`` topics."""
     colourings = map_colourings(available) or ["segment"]
-    return bp.build_blueprint(image_panels(available, declared), map_colouring=colourings[0])
+    return bp.build_blueprint(
+        image_panels(available, declared), map_colouring=colourings[0], timeline=timeline
+    )
+
+
+def initial_timeline(config: ViewerConfig, first_stamp_ns: int | None) -> str | None:
+    """The timeline shown first: ``config.timeline``, or for "auto" the frame timeline when the
+    source's stamps are relative (before 2000), else rerun's choice (None)."""
+    if config.timeline != "auto":
+        return config.timeline
+    if first_stamp_ns is not None and first_stamp_ns < ABSOLUTE_TIME_NS:
+        return "frame"
+    return None
 
 
 def missing_notes(available: Iterable[str]) -> list[str]:
@@ -432,6 +476,15 @@ class FrameLogger:
         self._calibration: tuple[float, ...] | None = None
         self._views = {t: resolve_view(t, self.declared) for t in self.available}
         self.colourings = map_colourings(self.available)
+        self.map_logger = MapLogger(
+            self.rec,
+            bp.MAP_COLOURINGS,
+            self.config.map.voxel_size,
+            self.config.map_points,
+            self.config.map_block,
+        )
+        self.time_origin_ns: int | None = None
+        self.seen = 0
 
     # -- helpers used by the view functions ----------------------------------------------------
     def scalar(self, entity: str, value: float) -> None:
@@ -464,10 +517,23 @@ class FrameLogger:
     def log_frame(
         self, frame: int, stamp_ns: int, messages: Mapping[str, Any], last: bool = False
     ) -> None:
-        """Log one frame's messages (topic -> decoded message) on both timelines."""
+        """Log one frame's messages (topic -> decoded message) on both timelines.
+
+        With ``config.every`` > 1 only every n-th frame passed here is logged; the others only
+        apply their segment merges and cluster assignment to the map (so it stays right).
+        """
+        self.seen += 1
+        if not last and (self.seen - 1) % self.config.every:
+            skip_frame(self.map, messages)
+            return
         self.frame = frame
         self.rec.set_time("frame", sequence=frame)
-        self.rec.set_time("source_time", timestamp=np.datetime64(int(stamp_ns), "ns"))
+        if self.time_origin_ns is None:
+            self.time_origin_ns = 0 if stamp_ns >= ABSOLUTE_TIME_NS else int(stamp_ns)
+        if self.time_origin_ns == 0:
+            self.rec.set_time("source_time", timestamp=np.datetime64(int(stamp_ns), "ns"))
+        else:  # relative stamps: seconds since the first frame, not 1970-01-01
+            self.rec.set_time("source_time", duration=(stamp_ns - self.time_origin_ns) * 1e-9)
         for text in getattr(self, "_pending_notes", ()):
             self.note(text, level="WARN")
         self._pending_notes = []
@@ -505,34 +571,43 @@ class FrameLogger:
         )
 
     def log_map(self) -> None:
-        """Log the map's three colourings and the segment centroids at the current time."""
+        """Log the map's changed blocks (each colouring) and the labels at the current time."""
         if not len(self.map):
             return
         full = self.map.snapshot()
-        snap = full.subsample(self.config.map_points)
-        radius = 0.5 * self.config.map.voxel_size
         colors = {
-            "segment": lambda: id_colors(snap.segment),
-            "cluster": lambda: id_colors(snap.cluster),
-            "class": lambda: class_colors(snap.gt_class),
+            "segment": lambda snap: id_colors(snap.segment),
+            "cluster": lambda snap: id_colors(snap.cluster),
+            "class": lambda snap: class_colors(snap.gt_class),
         }
-        for name in self.colourings or ["segment"]:  # uncoloured (black) points when none
-            entity = bp.MAP_COLOURINGS[name]
-            self.rec.log(entity, rr.Points3D(snap.positions, colors=colors[name](), radii=radius))
+        names = self.colourings or ["segment"]  # uncoloured (black) points when none
+        self.map_logger.log(full, {name: colors[name] for name in names})
         if "segment" not in self.colourings or "cluster" not in self.colourings:
             return
-        labels, centroids, clusters = segment_centroids(full, self.config.centroid_min_points)
-        if labels.size:
+        pick = segment_labels if self.config.segment_labels else cluster_labels
+        labels = pick(full, self.config.label_budget, self.config.centroid_min_points)
+        if labels.texts:
             self.rec.log(
                 bp.CENTROIDS,
                 rr.Points3D(
-                    centroids,
-                    colors=id_colors(clusters),
-                    radii=0.02,
-                    labels=[f"cluster {c}" for c in clusters.tolist()],
+                    labels.positions,
+                    colors=id_colors(labels.ids),
+                    radii=0.03,
+                    labels=labels.texts,
                     show_labels=True,
                 ),
             )
+        else:
+            self.rec.log(bp.CENTROIDS, rr.Clear(recursive=False))
+
+
+def skip_frame(point_map: LabelledPointMap, messages: Mapping[str, Any]) -> None:
+    """A frame not logged: apply its segment merges and cluster assignment to the map only."""
+    update_from_messages(
+        point_map,
+        -1,
+        {t: messages[t] for t in (SEGMENT_LABELS, CLUSTER_ASSIGNMENTS) if t in messages},
+    )
 
 
 # -- sinks and drivers ---------------------------------------------------------------------------
@@ -540,15 +615,31 @@ class FrameLogger:
 
 @dataclass(frozen=True)
 class Sink:
-    """Where the rerun data goes: an .rrd file, a spawned viewer, and/or a gRPC server."""
+    """Where the rerun data goes: an .rrd file, a spawned viewer, and/or a gRPC server.
+
+    Attributes:
+        save: the .rrd file to write.
+        spawn: start a native viewer and stream to it.
+        serve: host a gRPC server (``viewer_serve.ServeOptions``: 127.0.0.1 by default).
+    """
 
     save: Path | None = None
     spawn: bool = False
-    serve: bool = False
+    serve: ServeOptions | None = None
 
 
-def open_stream(sink: Sink, blueprint: Any, recording_id: str, live: bool) -> rr.RecordingStream:
-    """A rerun recording stream connected to ``sink`` with ``blueprint`` as its default."""
+def open_stream(
+    sink: Sink, blueprint: Any, recording_id: str, live: bool
+) -> tuple[rr.RecordingStream, StartedServer | None]:
+    """A rerun recording stream connected to ``sink`` with ``blueprint`` as its default.
+
+    With ``sink.serve`` the gRPC server is listening when this returns (its startup line printed
+    to stderr); it stops when the stream is disconnected or garbage-collected, so keep the stream.
+
+    Raises:
+        ServeError: the server cannot listen on the asked address and port.
+    """
+    server = make_server_sink(sink.serve) if sink.serve is not None else None
     rec = rr.RecordingStream("inseg-log", recording_id=recording_id, send_properties=False)
     rec.set_log_tick_enabled(False)
     if not live:  # replays are deterministic: only the recording's own timelines
@@ -559,19 +650,29 @@ def open_stream(sink: Sink, blueprint: Any, recording_id: str, live: bool) -> rr
     if sink.spawn:
         rr.spawn(connect=False)
         sinks.append(rr.GrpcSink())
-    if sink.serve:
-        sinks.append(rr.GrpcServerSink())
+    if server is not None:
+        sinks.append(server.sink)
     if not sinks:
         raise InputError("nothing to do: pass --save OUT.rrd, --spawn or --serve")
     rec.set_sinks(*sinks, default_blueprint=blueprint)
-    return rec
+    if server is not None:
+        try:
+            confirm_listening(server)
+        except BaseException:
+            rec.disconnect()
+            raise
+    return rec, server
 
 
 @dataclass
 class ViewSummary:
+    """What ``view_recording`` did; ``stream`` is the still-open stream when serving."""
+
     frames: int
     seconds: float
     notes: list[str]
+    stream: rr.RecordingStream | None = None
+    server: StartedServer | None = None
 
     @property
     def frames_per_second(self) -> float:
@@ -620,9 +721,11 @@ def view_recording(
         available = set(recording.channels)
         declared = declared_views()
         selected = select_frames(recording.frames, frames)
-        blueprint = blueprint_for(available, declared)
-        rec = open_stream(sink, blueprint, f"inseg-log:{Path(path).name}", live=False)
-        logger = FrameLogger(rec, available, config or ViewerConfig(), declared)
+        config = config or ViewerConfig()
+        first_stamp = recording.stamp_of(selected[0]) if selected else None
+        blueprint = blueprint_for(available, declared, initial_timeline(config, first_stamp))
+        rec, server = open_stream(sink, blueprint, f"inseg-log:{Path(path).name}", live=False)
+        logger = FrameLogger(rec, available, config, declared)
         notes = missing_notes(available)
         if not selected:
             notes.append(f"no frames in the selected range of {Path(path).name}")
@@ -635,9 +738,15 @@ def view_recording(
         if not selected:
             rec.log(bp.NOTES, rr.TextLog(notes[-1], level="WARN"), static=True)
         rec.flush()
-        if not sink.serve:
+        if server is None:
             rec.disconnect()
-    return ViewSummary(frames=len(selected), seconds=time.perf_counter() - t0, notes=notes)
+    return ViewSummary(
+        frames=len(selected),
+        seconds=time.perf_counter() - t0,
+        notes=notes,
+        stream=rec if server is not None else None,
+        server=server,
+    )
 
 
 class LiveViewer:
@@ -650,6 +759,9 @@ class LiveViewer:
         self.sink = sink
         self.config = config or ViewerConfig()
         self.logger: FrameLogger | None = None
+        self.server: StartedServer | None = None
+        if sink.serve is not None:  # a taken port fails now, before the recording starts
+            resolve_port(sink.serve)
 
     def __call__(self, frame: Any, inputs: Mapping[str, Any], result: Any) -> None:
         messages: dict[str, Any] = dict(inputs)
@@ -659,28 +771,40 @@ class LiveViewer:
         if self.logger is None:
             available = set(messages)
             declared = declared_views()
-            blueprint = blueprint_for(available, declared)
-            rec = open_stream(self.sink, blueprint, f"inseg-log-live:{time.time_ns()}", True)
+            timeline = initial_timeline(self.config, frame.stamp_ns)
+            blueprint = blueprint_for(available, declared, timeline)
+            rec, self.server = open_stream(
+                self.sink, blueprint, f"inseg-log-live:{time.time_ns()}", True
+            )
             self.logger = FrameLogger(rec, available, self.config, declared)
             self.logger.begin(missing_notes(available))
         self.logger.log_frame(frame.index, frame.stamp_ns, messages)
 
-    def close(self) -> None:
-        """Log the final map and flush everything to the sink."""
+    def finish(self) -> None:
+        """Log the final map and flush everything to the sink (a server keeps serving)."""
         if self.logger is not None:
             self.logger.log_map()
             self.logger.rec.flush()
+
+    def close(self) -> None:
+        """``finish``, then disconnect: a gRPC server stops and releases its port."""
+        if self.logger is not None:
+            self.finish()
             self.logger.rec.disconnect()
+            self.logger = None
 
 
-def make_live_viewer(target: str | Path, config: ViewerConfig | None = None) -> LiveViewer:
+def make_live_viewer(
+    target: str | Path, config: ViewerConfig | None = None, serve: ServeOptions | None = None
+) -> LiveViewer:
     """A ``Recorder(on_frame=...)`` callback: ``target`` is ``spawn``, ``serve`` or an .rrd path.
 
+    ``serve`` says where a ``serve`` target listens (default: 127.0.0.1, port 9876 when free).
     Call ``close()`` after the recording to flush the final map.
     """
     text = str(target)
     if text == "spawn":
         return LiveViewer(Sink(spawn=True), config)
     if text == "serve":
-        return LiveViewer(Sink(serve=True), config)
+        return LiveViewer(Sink(serve=serve or ServeOptions()), config)
     return LiveViewer(Sink(save=Path(text)), config)

@@ -12,8 +12,9 @@ Entity paths live here so the viewer and its blueprint agree on them:
     world/camera/image/heat/<topic>    Image, colour-mapped heat map (entropy)
     world/trajectory/estimated         LineStrips3D of the estimated poses
     world/trajectory/ground_truth      LineStrips3D of the ground-truth poses
-    world/map/segment|cluster|class    Points3D, the labelled map in three colourings
-    world/map/centroids                Points3D, segment centroids labelled with their cluster
+    world/map/segment|cluster|class/b<i>_<j>_<k>
+                                       Points3D, the labelled map in three colourings, 1 m blocks
+    world/map/centroids                Points3D, one text label per cluster (or per segment)
     plots/timing/<stage>, plots/timing/total, plots/rate/hz, plots/counts/*, plots/memory/*,
     plots/slam/*                       Scalars
     notes                              TextLog (missing channels, tracking failures)
@@ -84,7 +85,10 @@ def image_view(panel: ImagePanel) -> rrb.Spatial2DView:
 
 
 def build_blueprint(
-    panels: Sequence[ImagePanel], map_colouring: str = "segment", grid_columns: int = 3
+    panels: Sequence[ImagePanel],
+    map_colouring: str = "segment",
+    grid_columns: int = 3,
+    timeline: str | None = None,
 ) -> rrb.Blueprint:
     """The default layout: 3D view and time series on the left, the image grid on the right.
 
@@ -93,6 +97,8 @@ def build_blueprint(
             empty; the viewer logs a note saying why).
         map_colouring: the map colouring visible at first: "segment", "cluster" or "class".
         grid_columns: columns of the image grid.
+        timeline: the timeline the time panel shows first ("frame", "source_time"; None: rerun's
+            choice).
     """
     series = rrb.Horizontal(
         rrb.TimeSeriesView(origin=TIMING, name="Stage time (ms)"),
@@ -113,4 +119,6 @@ def build_blueprint(
         ),
         column_shares=[1, 1],
     )
-    return rrb.Blueprint(layout, collapse_panels=False)
+    if timeline is None:
+        return rrb.Blueprint(layout, collapse_panels=False)
+    return rrb.Blueprint(layout, rrb.TimePanel(timeline=timeline), collapse_panels=False)

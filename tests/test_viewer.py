@@ -130,20 +130,29 @@ def record_fake(path: Path, frames: int = FRAMES, **kwargs: Any) -> Path:
 
 def read_rrd(path: Path) -> dict[str, dict[str, Any]]:
     """Entity -> {"frames": set of frame indices, "source_time": set, "columns": set, "batches"}
-    of the temporal data (static data under "static")."""
+    of the temporal data (static data under "static").
+
+    The map's blocks (``world/map/<colouring>/b<i>_<j>_<k>``) are also gathered under their
+    colouring's entity."""
     out: dict[str, dict[str, Any]] = {}
     for chunk in rr.chunk.RrdReader(str(path)).stream():
         entity = chunk.entity_path.lstrip("/")
-        entry = out.setdefault(
-            entity, {"frames": set(), "source_time": set(), "columns": set(), "batches": []}
-        )
         batch = chunk.to_record_batch()
-        entry["columns"] |= set(batch.schema.names)
-        entry["batches"].append(batch)
-        if "frame" in batch.schema.names:
-            entry["frames"] |= set(batch.column("frame").to_pylist())
-        if "source_time" in batch.schema.names:
-            entry["source_time"] |= set(batch.column("source_time").cast("int64").to_pylist())
+        names = [entity]
+        parent, _, leaf = entity.rpartition("/")
+        if parent in (bp.MAP_SEGMENT, bp.MAP_CLUSTER, bp.MAP_CLASS) and leaf.startswith("b"):
+            names.append(parent)
+        for name in names:
+            entry = out.setdefault(
+                name, {"frames": set(), "source_time": set(), "columns": set(), "batches": []}
+            )
+            entry["columns"] |= set(batch.schema.names)
+            entry["batches"].append(batch)
+            if "frame" in batch.schema.names:
+                entry["frames"] |= set(batch.column("frame").to_pylist())
+            if "source_time" in batch.schema.names:
+                stamps = batch.column("source_time").cast("int64").to_pylist()
+                entry["source_time"] |= set(stamps)
     return out
 
 
@@ -198,7 +207,9 @@ PER_FRAME_ENTITIES = (
 
 
 def test_full_recording_has_every_view_on_both_timelines(fake_rrd: dict[str, Any]) -> None:
-    stamps = {f.timestamp_ns for f in TinySource(FRAMES)}
+    # TinySource's stamps start at 1 s (no real clock): source_time counts from the first frame.
+    raw = [f.timestamp_ns for f in TinySource(FRAMES)]
+    stamps = {t - raw[0] for t in raw}
     for entity in PER_FRAME_ENTITIES:
         assert entity in fake_rrd, entity
         assert fake_rrd[entity]["frames"] == set(range(FRAMES)), entity

@@ -4,49 +4,142 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 from inseg_log.errors import OutputExistsError
 
 
+def add_serve_options(parser: argparse.ArgumentParser, prefix: str = "") -> None:
+    """``--bind``, ``--port`` and ``--server-memory-limit`` (``prefix`` e.g. "rerun-")."""
+    from inseg_log.replayer.viewer_serve import DEFAULT_BIND, DEFAULT_MEMORY_LIMIT, DEFAULT_PORT
+
+    parser.add_argument(
+        f"--{prefix}bind",
+        default=DEFAULT_BIND,
+        metavar="ADDRESS",
+        help=f"address the gRPC server listens on (default {DEFAULT_BIND}: this machine only; "
+        "anything else exposes the recording, unauthenticated, to that network)",
+    )
+    parser.add_argument(
+        f"--{prefix}port",
+        type=int,
+        metavar="PORT",
+        help=f"gRPC server port (default {DEFAULT_PORT} when free, else a free port; "
+        "0: any free port)",
+    )
+    parser.add_argument(
+        f"--{prefix}server-memory-limit" if prefix else "--server-memory-limit",
+        default=DEFAULT_MEMORY_LIMIT,
+        metavar="SIZE",
+        help=f"data the server buffers for late viewers at most, oldest dropped first "
+        f"(default {DEFAULT_MEMORY_LIMIT}; e.g. 500MB, 25%%)",
+    )
+
+
+def serve_options_from(args: argparse.Namespace, prefix: str = ""):
+    from inseg_log.replayer.viewer_serve import ServeOptions, check_bind
+
+    key = prefix.replace("-", "_")
+    return ServeOptions(
+        bind=check_bind(getattr(args, f"{key}bind")),
+        port=getattr(args, f"{key}port"),
+        memory_limit=getattr(args, f"{key}server_memory_limit"),
+    )
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from inseg_log.replayer.viewer import ViewerConfig
+
     parser.add_argument("recording", type=Path, help="an inseg-log .mcap recording")
     target = parser.add_mutually_exclusive_group()
     target.add_argument("--save", type=Path, metavar="OUT.rrd", help="write an .rrd file")
     target.add_argument("--spawn", action="store_true", help="open a rerun viewer (default)")
     target.add_argument(
-        "--serve", action="store_true", help="host a gRPC server viewers connect to"
+        "--serve",
+        action="store_true",
+        help="host a gRPC server viewers connect to (127.0.0.1 unless --bind), until Ctrl-C",
     )
     parser.add_argument(
         "--frames", metavar="A:B", help="frame indices A (inclusive) to B (exclusive); A: and :B"
     )
+    defaults = ViewerConfig()
+    parser.add_argument(
+        "--every",
+        type=int,
+        default=1,
+        metavar="N",
+        help="log every N-th frame of the selection (long recordings; the map still fuses all)",
+    )
+    parser.add_argument(
+        "--max-points",
+        type=int,
+        default=defaults.map_points,
+        metavar="N",
+        help=f"points of each map colouring logged at most (default {defaults.map_points})",
+    )
+    parser.add_argument(
+        "--map-every",
+        type=int,
+        default=defaults.map_every,
+        metavar="N",
+        help=f"log the map every N-th logged frame and on the last (default {defaults.map_every})",
+    )
+    parser.add_argument(
+        "--segment-labels",
+        action="store_true",
+        help="label every segment centroid with its cluster (default: one label per cluster)",
+    )
+    parser.add_argument(
+        "--timeline",
+        choices=("auto", "frame", "source_time"),
+        default="auto",
+        help="timeline shown first; auto: source_time when the source has real timestamps",
+    )
     parser.add_argument("--force", action="store_true", help="overwrite an existing --save file")
+    add_serve_options(parser)
+
+
+def viewer_config_from(args: argparse.Namespace):
+    from inseg_log.errors import ConfigError
+    from inseg_log.replayer.viewer import ViewerConfig
+
+    for name in ("every", "max_points", "map_every"):
+        if getattr(args, name) < 1:
+            raise ConfigError(f"--{name.replace('_', '-')} {getattr(args, name)}: expected >= 1")
+    return ViewerConfig(
+        every=args.every,
+        map_points=args.max_points,
+        map_every=args.map_every,
+        segment_labels=args.segment_labels,
+        timeline=args.timeline,
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     from inseg_log.replayer.viewer import Sink, parse_frame_range, view_recording
+    from inseg_log.replayer.viewer_serve import wait_for_stop
 
     frames = parse_frame_range(args.frames)
+    config = viewer_config_from(args)
     if args.save is not None:
         if args.save.exists() and not args.force:
             raise OutputExistsError(f"{args.save} exists; pass --force to overwrite it")
         sink = Sink(save=args.save)
     elif args.serve:
-        sink = Sink(serve=True)
+        sink = Sink(serve=serve_options_from(args))
     else:
         sink = Sink(spawn=True)
-    summary = view_recording(args.recording, sink, frames)
+    summary = view_recording(args.recording, sink, frames, config)
     print(
         f"{summary.frames} frames in {summary.seconds:.1f} s "
         f"({summary.frames_per_second:.1f} frames/s)" + (f" -> {args.save}" if args.save else ""),
         file=sys.stderr,
     )
-    if args.serve:
-        print("serving on rerun+http://127.0.0.1:9876/proxy; Ctrl-C to stop", file=sys.stderr)
+    if summary.stream is not None:
         try:
-            while True:
-                time.sleep(1.0)
-        except KeyboardInterrupt:
-            return 0
+            url = summary.server.url if summary.server else ""
+            wait_for_stop(f"all frames sent; serving {url} until Ctrl-C (or SIGTERM)")
+        finally:
+            summary.stream.disconnect()  # the server stops and releases the port
+        print("server stopped", file=sys.stderr)
     return 0
