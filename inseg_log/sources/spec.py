@@ -64,6 +64,7 @@ def open_source(
         raise InputError(str(exc)) from None
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"invalid options for source {kind!r}: {exc}".splitlines()[0]) from None
+    announce_skipped(spec, source)
     if frames is not None and kind not in ("synthetic", "realsense"):
         source = _Limited(source, frames)
     if paced and not getattr(source, "live", False):
@@ -122,6 +123,23 @@ def _open(
         "7scenes": datasets.SevenScenesSequence,
     }[kind]
     return cls(Path(path), width=width, height=height, **options)
+
+
+def announce_skipped(spec: str, source: Any) -> None:
+    """Say on stderr, in one line, which input frames a source leaves out and why.
+
+    Sources list them in ``source.skipped`` (dicts with ``what``, ``reason`` and ``stamp_ns`` or
+    ``file``); ``describe()`` (so the recording's manifest) carries the same list.
+    """
+    import sys
+    from collections import Counter
+
+    skipped = getattr(source, "skipped", None) or []
+    if not skipped:
+        return
+    counts = Counter((s.get("what", "frame"), s.get("reason", "")) for s in skipped)
+    parts = [f"{n} {what} ({reason})" for (what, reason), n in sorted(counts.items())]
+    print(f"note: {spec}: skipped {'; '.join(parts)}", file=sys.stderr)
 
 
 class _Limited:
