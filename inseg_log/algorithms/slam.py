@@ -30,6 +30,7 @@ import open3d.core as o3c
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from inseg_log.algorithms.slam_icp import icp_point_to_plane, vertex_normal_maps
+from inseg_log.algorithms.slam_keyframes import KeyframeStore, frame_code, pose_distance
 from inseg_log.algorithms.slam_map import LabelledTsdfMap, ModelRender
 from inseg_log.frame import Intrinsics
 
@@ -43,6 +44,15 @@ class SlamConfig(BaseModel):
 
     voxel_size: float = Field(0.02, gt=0, description="TSDF voxel edge length.")
     trunc_voxels: float = Field(4.0, gt=0, description="TSDF truncation in voxels.")
+    depth_scale: float = Field(
+        1.0,
+        gt=0.5,
+        lt=2.0,
+        description="Depth-scale calibration: input depth is multiplied by this before anything "
+        "else (for sensors whose depth is biased against the true scale; 1 = off). Measure it "
+        "with `inseg-log bench-slam` on a sequence with ground truth (the similarity alignment's "
+        "scale).",
+    )
     depth_min: float = Field(0.1, ge=0, description="Nearer depth is ignored.")
     depth_max: float = Field(3.5, gt=0, description="Farther depth is ignored.")
     block_count: int = Field(20000, gt=0, description="Initial hashmap capacity in 8^3 blocks.")
@@ -85,12 +95,56 @@ class SlamConfig(BaseModel):
     min_hessian_eig: float = Field(
         1e-4, ge=0, description="Smaller min eigenvalue of J^T J / n = degenerate = failure."
     )
+    relocalisation: bool = Field(
+        True,
+        description="After `lost_after` rejected frames in a row tracking is lost: the map is "
+        "kept, nothing is fused, and each frame is re-localised against the keyframe store.",
+    )
+    lost_after: int = Field(3, ge=1, description="Rejected frames in a row that mean 'lost'.")
+    max_keyframes: int = Field(
+        600, ge=1, description="Keyframe store capacity (1.2 KiB of code + pose per keyframe)."
+    )
+    keyframe_min_translation: float = Field(
+        0.10, gt=0, description="A fused frame becomes a keyframe when every stored keyframe is "
+        "farther than this (m) or `keyframe_min_rotation_deg` away.",
+    )
+    keyframe_min_rotation_deg: float = Field(10.0, gt=0, description="See above (degrees).")
+    reloc_candidates: int = Field(
+        4, ge=1, description="Most similar keyframes tried per lost frame (plus the last pose)."
+    )
+    reloc_icp_max_dist: tuple[float, ...] = Field(
+        (0.30, 0.15, 0.06, 0.03), description="Association distance per relocalisation ICP level."
+    )
+    reloc_icp_iterations: tuple[int, ...] = Field(
+        (10, 10, 6, 4), description="Iterations per relocalisation ICP level."
+    )
+    reloc_icp_strides: tuple[int, ...] = Field(
+        (8, 8, 4, 2), description="Source subsampling per relocalisation ICP level."
+    )
+    reloc_min_inlier_fraction: float = Field(
+        0.6, ge=0, le=1, description="A relocalisation is accepted only above this inlier "
+        "fraction (at 3 cm) and below `reloc_max_rmse`; fusion resumes one tracked frame later.",
+    )
+    reloc_max_rmse: float = Field(0.012, gt=0, description="See above (metres).")
+    reloc_min_hessian_eig: float = Field(
+        5e-3, ge=0, description="Relocalisation and its verification need a well-constrained "
+        "ICP (min eigenvalue of J^T J / n): a view sliding along a wall waits for a better one.",
+    )
+    reloc_verify_translation: float = Field(
+        0.025, gt=0, description="After a relocalisation, frames are tracked but not fused until "
+        "one tracks with less motion than this (m) and `reloc_verify_rotation_deg`: the ICP has "
+        "settled, the pose is verified.",
+    )
+    reloc_verify_rotation_deg: float = Field(3.0, gt=0, description="See above (degrees).")
 
     @model_validator(mode="after")
     def _check(self) -> SlamConfig:
         n = len(self.icp_strides)
         if n == 0 or len(self.icp_iterations) != n or len(self.icp_max_dist) != n:
             raise ValueError("icp_strides, icp_iterations, icp_max_dist need equal, >0 lengths")
+        m = len(self.reloc_icp_max_dist)
+        if m == 0 or len(self.reloc_icp_iterations) != m or len(self.reloc_icp_strides) != m:
+            raise ValueError("reloc_icp_* need equal, >0 lengths")
         if self.depth_max <= self.depth_min:
             raise ValueError("depth_max must exceed depth_min")
         return self
@@ -112,6 +166,11 @@ class SlamResult:
         map_size: number of voxels with weight > 0.
         model: the map ray-cast at ``pose`` after fusion, at 1/``render_stride`` resolution.
         render_stride: model pixel (j, i) corresponds to frame pixel (stride*j, stride*i).
+        state: "tracking" (tracked or initialised; fused when ``tracking_ok``), "lost" (tracking
+            lost: not fused, pose kept) or "relocalised" (pose found again against a stored
+            keyframe this frame; not fused until the next frame tracks); "ground_truth".
+        keyframe: id of the keyframe a relocalisation used (-1: none, or the last pose).
+        keyframes: keyframes stored after this frame.
     """
 
     pose: np.ndarray
@@ -125,6 +184,9 @@ class SlamResult:
     map_size: int
     model: ModelRender
     render_stride: int
+    state: str = "tracking"
+    keyframe: int = -1
+    keyframes: int = 0
 
 
 def _rotation_angle_deg(rot: np.ndarray) -> float:
@@ -157,6 +219,13 @@ class DenseSlam:
         self._blocks = np.zeros((0, 3), np.int32)  # blocks of the last fused frame
         self._k = np.eye(3)  # camera matrix and (width, height) of the last frame
         self._size = (0, 0)
+        self.keyframes = KeyframeStore(
+            self.config.max_keyframes, self.config.keyframe_min_translation,
+            self.config.keyframe_min_rotation_deg,
+        )  # fmt: skip
+        self._state = "tracking"  # tracking | lost | relocalised
+        self._fails = 0  # rejected frames in a row
+        self._last_min_eig = 0.0  # of the last tracking ICP (not part of the state: per frame)
 
     # -- label store interface used by the 3D segmentation map -------------------------------
     def read_labels(self, element_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -203,6 +272,8 @@ class DenseSlam:
         if not np.all(np.isfinite(depth)):
             raise ValueError("depth contains non-finite values")
 
+        if cfg.depth_scale != 1.0:
+            depth = depth * np.float32(cfg.depth_scale)
         depth = np.where((depth >= cfg.depth_min) & (depth <= cfg.depth_max), depth, 0)
         depth = depth.astype(np.float32)
         k = intrinsics.matrix()
@@ -210,21 +281,55 @@ class DenseSlam:
         n_valid = int(valid.sum())
 
         fitness, rmse = float("nan"), float("nan")
-        ok, reason = True, ""
+        ok, reason, keyframe = True, "", -1
+        relocalised = False
         if cfg.pose_source == "ground_truth":
             pose, reason = gt_pose, "ground_truth"
         elif self._fused == 0:  # nothing mapped yet: (re)initialise
             pose = gt_pose if gt_pose is not None else np.eye(4)
             if self._pose is not None and gt_pose is None:
                 pose = self._pose
+        elif self._state == "lost":
+            pose, relocalised, reason, fitness, rmse, keyframe = self._relocalise(
+                color, depth, vertex, normal, valid, n_valid, k, w, h
+            )
+            ok = False  # a relocalised frame is not fused: the next tracked frame verifies it
         else:
             pose, ok, reason, fitness, rmse = self._track(vertex, normal, valid, n_valid, k)
+            if ok and self._state == "relocalised":
+                assert self._pose is not None
+                jump_t, jump_r = pose_distance(self._pose, pose)
+                if (
+                    jump_t > cfg.reloc_verify_translation
+                    or jump_r > cfg.reloc_verify_rotation_deg
+                    or self._last_min_eig < cfg.reloc_min_hessian_eig
+                ):
+                    ok, relocalised = False, True  # still settling: track on, do not fuse yet
+                    reason = f"relocalised, verifying (moved {jump_t:.3f} m, {jump_r:.1f} deg)"
         if ok and n_valid < cfg.min_valid_pixels:
             ok, reason = False, f"too few valid depth pixels ({n_valid})"
         self._frames += 1
         self._k, self._size = k, (w, h)
+        if cfg.pose_source == "ground_truth":
+            state = "ground_truth"
+        elif relocalised:
+            state = "relocalised"
+        elif ok:
+            state, self._fails = "tracking", 0
+        else:
+            self._fails += 1
+            lost = self._state in ("lost", "relocalised") or self._fails >= cfg.lost_after
+            state = "lost" if (cfg.relocalisation and lost and self._fused > 0) else "tracking"
+        self._state = state
         if ok:
             self._fuse_and_render(depth, pose, k, w, h)
+            if state == "tracking" and self.keyframes.wants(self._pose):
+                self.keyframes.add(frame_code(color, depth), self._pose, self._frames - 1)
+        elif relocalised:
+            self._pose = np.array(pose, np.float64)
+            self._velocity = np.eye(4)
+            self._blocks = self._view_blocks(depth, k, self._pose)
+            self._model = self._render(w, h, k)
         elif self._model is None:
             self._pose = np.array(pose, np.float64)
             self._model = self._empty_render(w, h)
@@ -241,6 +346,9 @@ class DenseSlam:
             map_size=self.map.n_observed,
             model=self._model,
             render_stride=cfg.render_stride,
+            state=state,
+            keyframe=keyframe,
+            keyframes=len(self.keyframes),
         )
 
     def _empty_render(self, w: int, h: int) -> ModelRender:
@@ -271,6 +379,7 @@ class DenseSlam:
             cfg.icp_damping,
         )  # fmt: skip
         fitness = n_in / max(n_src, 1)
+        self._last_min_eig = min_eig
         jump_t = float(np.linalg.norm(rel[:3, 3]))
         jump_r = _rotation_angle_deg(rel[:3, :3])
         reason = ""
@@ -290,6 +399,67 @@ class DenseSlam:
         self._velocity = rel
         return prev @ rel, True, "", fitness, rmse
 
+    def _view_blocks(self, depth: np.ndarray, k: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        """Allocated map blocks (N, 3) int32, canonical order, touched by ``depth`` at ``pose``."""
+        cfg = self.config
+        ext = o3c.Tensor(np.linalg.inv(pose), o3c.float64)
+        blocks = self.map.frustum_blocks(
+            depth, o3c.Tensor(k, o3c.float64), ext, cfg.depth_max, cfg.trunc_voxels
+        )
+        if blocks.shape[0] == 0:
+            return np.zeros((0, 3), np.int32)
+        _, found = self.map.grid.hashmap().find(blocks)
+        keys = blocks.numpy()[found.numpy()]
+        return np.ascontiguousarray(keys[np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))])
+
+    def _relocalise(
+        self, color: np.ndarray, depth: np.ndarray, vertex: np.ndarray, normal: np.ndarray,
+        valid: np.ndarray, n_valid: int, k: np.ndarray, w: int, h: int,
+    ) -> tuple[np.ndarray, bool, str, float, float, int]:  # fmt: skip
+        """Try the most similar keyframes (and the last pose): ICP against the map rendered at
+        each; accept the best one passing the strict checks. Returns (pose, found, reason,
+        fitness, rmse, keyframe id)."""
+        cfg = self.config
+        assert self._pose is not None
+        prev = self._pose
+        if n_valid < cfg.min_valid_pixels:
+            return prev, False, f"lost: too few valid depth pixels ({n_valid})", 0.0, 0.0, -1
+        ids, _ = self.keyframes.nearest(frame_code(color, depth), cfg.reloc_candidates)
+        candidates = [(int(i), self.keyframes.poses[i]) for i in ids] + [(-1, prev)]
+        best: tuple[float, float, int, np.ndarray] | None = None
+        kr = render_intrinsics(k, cfg.render_stride)
+        for kf, start in candidates:
+            # Two rounds: ICP against the map rendered at the keyframe's pose, then again
+            # (finest levels) against the map rendered at the pose found, which shows what the
+            # current frame sees.
+            pose, fitness = start, -1.0
+            for first in (True, False):
+                blocks = self._view_blocks(depth, k, pose)
+                model = self._render(w, h, k, blocks, pose) if len(blocks) else None
+                if model is None or not np.any(model.depth > 0):
+                    fitness = -1.0
+                    break
+                lv = slice(0, None) if first else slice(-2, None)
+                rel, n_in, n_src, rmse, min_eig = icp_point_to_plane(
+                    vertex, normal, valid, model.vertex, model.normal, kr, np.eye(4),
+                    cfg.reloc_icp_strides[lv], cfg.reloc_icp_iterations[lv],
+                    cfg.reloc_icp_max_dist[lv], cfg.icp_min_cos, cfg.icp_min_step,
+                    cfg.icp_damping,
+                )  # fmt: skip
+                fitness = n_in / max(n_src, 1)
+                pose = pose @ rel
+            if (
+                fitness >= cfg.reloc_min_inlier_fraction
+                and rmse <= cfg.reloc_max_rmse
+                and min_eig >= cfg.reloc_min_hessian_eig
+                and (best is None or fitness > best[0])
+            ):
+                best = (fitness, rmse, kf, pose)
+        if best is None:
+            return prev, False, "lost: no keyframe verified", float("nan"), float("nan"), -1
+        fitness, rmse, kf, pose = best
+        return pose, True, f"relocalised (keyframe {kf})", fitness, rmse, kf
+
     def _fuse_and_render(self, depth: np.ndarray, pose: np.ndarray, k: np.ndarray, w: int, h: int):
         cfg = self.config
         kt = o3c.Tensor(k, o3c.float64)
@@ -308,15 +478,20 @@ class DenseSlam:
         self._blocks = np.ascontiguousarray(keys[np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))])
         self._model = self._render(w, h, k)
 
-    def _render(self, w: int, h: int, k: np.ndarray) -> ModelRender:
+    def _render(
+        self, w: int, h: int, k: np.ndarray, blocks: np.ndarray | None = None,
+        pose: np.ndarray | None = None,
+    ) -> ModelRender:  # fmt: skip
         cfg = self.config
         s = cfg.render_stride
-        assert self._pose is not None
-        if len(self._blocks) == 0:
+        blocks = self._blocks if blocks is None else blocks
+        pose = self._pose if pose is None else pose
+        assert pose is not None
+        if len(blocks) == 0:
             return self._empty_render(w, h)
         return self.map.render(
-            o3c.Tensor(self._blocks), render_intrinsics(k, s),
-            o3c.Tensor(np.linalg.inv(self._pose), o3c.float64), -(-w // s), -(-h // s),
+            o3c.Tensor(blocks), render_intrinsics(k, s),
+            o3c.Tensor(np.linalg.inv(pose), o3c.float64), -(-w // s), -(-h // s),
             cfg.depth_min, cfg.depth_max, float(min(self._fused, 3)), cfg.trunc_voxels,
         )  # fmt: skip
 

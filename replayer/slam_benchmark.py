@@ -1,0 +1,199 @@
+"""Side-by-side SLAM benchmark: our SLAM stage alone against Open3D's tensor SLAM pipeline.
+
+Both run on the same frames (the source's, at the processing resolution), the same voxel size and
+depth range, both start at the first frame's ground-truth pose. Reported per system: aligned ATE
+(TUM, rigid Horn alignment), similarity-aligned ATE (with scale; a diagnostic for biased sensor
+depth), unaligned ATE, wall and CPU time per frame (median), tracking failures; and the ratios
+ours / Open3D. Open3D's pipeline is the one of its ``examples/python/t_reconstruction_system/
+dense_slam.py``: ``o3d.t.pipelines.slam.Model`` frame-to-model point-to-plane odometry against
+its ray-cast model, integrate, ray-cast.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from inseg_log.algorithms.slam import DenseSlam, SlamConfig
+from inseg_log.algorithms.trajectory_metrics import ate_rmse
+from inseg_log.frame import Frame
+
+
+@dataclass
+class SystemRun:
+    """One system's trajectory and timings over a sequence.
+
+    Attributes:
+        poses: (N, 4, 4) float64 estimated camera-to-world poses.
+        wall_ms, cpu_ms: (N,) per-frame wall time and process CPU time (all threads), ms.
+        failures: frames whose tracking was rejected.
+        extra: system-specific counters (e.g. relocalisations).
+    """
+
+    poses: np.ndarray
+    wall_ms: np.ndarray
+    cpu_ms: np.ndarray
+    failures: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self, gt: np.ndarray) -> dict[str, Any]:
+        """JSON-able figures against ground truth ``gt`` (N, 4, 4)."""
+        ok = np.all(np.isfinite(self.poses.reshape(len(self.poses), -1)), axis=1)
+        est, ref = self.poses[ok], gt[ok]
+        return {
+            "ate_aligned_m": ate_rmse(est, ref),
+            "ate_sim3_aligned_m": ate_rmse(est, ref, with_scale=True),
+            "ate_unaligned_m": ate_rmse(est, ref, align=False),
+            "median_wall_ms": float(np.median(self.wall_ms)),
+            "median_cpu_ms": float(np.median(self.cpu_ms)),
+            "mean_wall_ms": float(np.mean(self.wall_ms)),
+            "failures": int(self.failures),
+            "frames": len(self.poses),
+            **self.extra,
+        }
+
+
+def run_ours(frames: Sequence[Frame], config: SlamConfig) -> SystemRun:
+    """Our SLAM (``DenseSlam``, the SLAM stage's algorithm) over ``frames``; GT seeds frame 0."""
+    slam = DenseSlam(config)
+    poses, wall, cpu, fails = [], [], [], 0
+    states: dict[str, int] = {}
+    for f in frames:
+        c0, t0 = time.process_time(), time.perf_counter()
+        res = slam.step(f.color, f.depth, f.intrinsics, f.gt_pose)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+        poses.append(res.pose)
+        fails += not res.tracking_ok
+        state = getattr(res, "state", "tracking" if res.tracking_ok else "lost")
+        states[state] = states.get(state, 0) + 1
+    return SystemRun(
+        np.array(poses), 1e3 * np.array(wall), 1e3 * np.array(cpu), fails,
+        {"states": states, "keyframes": len(getattr(slam, "keyframes", ()) or ())},
+    )  # fmt: skip
+
+
+def run_open3d(
+    frames: Sequence[Frame],
+    voxel_size: float,
+    depth_min: float,
+    depth_max: float,
+    trunc_voxels: float = 8.0,
+    depth_diff: float = 0.07,
+    block_count: int = 40000,
+) -> SystemRun:
+    """Open3D's tensor dense SLAM (``o3d.t.pipelines.slam``) on CPU over ``frames``.
+
+    Defaults (truncation 8 voxels, association distance 0.07 m, 16^3 blocks) are those of
+    Open3D's ``dense_slam.py`` example; voxel size and depth range follow ours.
+    """
+    import open3d as o3d
+    import open3d.core as o3c
+
+    device = o3c.Device("CPU:0")
+    k = o3c.Tensor(frames[0].intrinsics.matrix(), o3c.float64)
+    t_cur = np.array(frames[0].gt_pose if frames[0].gt_pose is not None else np.eye(4))
+    model = o3d.t.pipelines.slam.Model(
+        voxel_size, 16, block_count, o3c.Tensor(t_cur), device
+    )
+    h, w = frames[0].depth.shape
+    input_frame = o3d.t.pipelines.slam.Frame(h, w, k, device)
+    raycast_frame = o3d.t.pipelines.slam.Frame(h, w, k, device)
+    poses, wall, cpu, fails = [], [], [], 0
+    for i, f in enumerate(frames):
+        c0, t0 = time.process_time(), time.perf_counter()
+        depth = np.where((f.depth >= depth_min) & (f.depth <= depth_max), f.depth, 0)
+        input_frame.set_data_from_image(
+            "depth", o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth, np.float32)))
+        )
+        input_frame.set_data_from_image(
+            "color", o3d.t.geometry.Image(o3c.Tensor((f.color / 255.0).astype(np.float32)))
+        )
+        if i > 0:
+            try:
+                result = model.track_frame_to_model(
+                    input_frame, raycast_frame, 1.0, depth_max, depth_diff
+                )
+                t_cur = t_cur @ result.transformation.numpy()
+            except RuntimeError:  # Open3D raises when odometry finds too few correspondences
+                fails += 1
+        poses.append(t_cur.copy())
+        model.update_frame_pose(i, o3c.Tensor(t_cur))
+        model.integrate(input_frame, 1.0, depth_max, trunc_voxels)
+        model.synthesize_model_frame(
+            raycast_frame, 1.0, depth_min, depth_max, trunc_voxels, False
+        )
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return SystemRun(np.array(poses), 1e3 * np.array(wall), 1e3 * np.array(cpu), fails)
+
+
+def compare(
+    name: str,
+    frames: Sequence[Frame],
+    config: SlamConfig,
+    open3d: bool = True,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Run both systems on ``frames`` (which need ground-truth poses) and compare them."""
+    if not frames:
+        raise ValueError(f"{name}: no frames")
+    if any(f.gt_pose is None for f in frames):
+        raise ValueError(f"{name}: every frame needs a ground-truth pose for the ATE")
+    gt = np.array([f.gt_pose for f in frames])
+    out: dict[str, Any] = {
+        "sequence": name,
+        "frames": len(frames),
+        "width": int(frames[0].depth.shape[1]),
+        "height": int(frames[0].depth.shape[0]),
+        "voxel_size_m": config.voxel_size,
+    }
+    ours = run_ours(frames, config).summary(gt)
+    out["ours"] = ours
+    if log:
+        ate, ms = 100 * ours["ate_aligned_m"], ours["median_wall_ms"]
+        log(f"{name}: ours ATE {ate:.2f} cm, {ms:.1f} ms")
+    if open3d:
+        o3 = run_open3d(frames, config.voxel_size, config.depth_min, config.depth_max).summary(gt)
+        out["open3d"] = o3
+        out["ratio_ours_over_open3d"] = {
+            "ate_aligned": ours["ate_aligned_m"] / o3["ate_aligned_m"],
+            "ate_sim3_aligned": ours["ate_sim3_aligned_m"] / o3["ate_sim3_aligned_m"],
+            "median_wall_ms": ours["median_wall_ms"] / o3["median_wall_ms"],
+            "median_cpu_ms": ours["median_cpu_ms"] / o3["median_cpu_ms"],
+        }
+        if log:
+            log(
+                f"{name}: Open3D ATE {100 * o3['ate_aligned_m']:.2f} cm, "
+                f"{o3['median_wall_ms']:.1f} ms"
+            )
+    return out
+
+
+def format_results(results: Sequence[dict[str, Any]]) -> str:
+    """A plain-text table of :func:`compare` results."""
+    lines = [
+        "sequence                         frames   ours ATE (sim3)   Open3D ATE (sim3)  "
+        "ours ms (cpu)   Open3D ms (cpu)",
+    ]
+    for r in results:
+        o = r["ours"]
+        row = (
+            f"{r['sequence'][:32]:<32} {r['frames']:>6}   {100 * o['ate_aligned_m']:5.2f} "
+            f"({100 * o['ate_sim3_aligned_m']:4.2f}) cm"
+        )
+        if "open3d" in r:
+            p = r["open3d"]
+            row += (
+                f"   {100 * p['ate_aligned_m']:5.2f} ({100 * p['ate_sim3_aligned_m']:4.2f}) cm"
+                f"   {o['median_wall_ms']:5.1f} ({o['median_cpu_ms']:5.1f})"
+                f"   {p['median_wall_ms']:5.1f} ({p['median_cpu_ms']:5.1f})"
+            )
+        else:
+            row += f"   {'-':>21}   {o['median_wall_ms']:5.1f} ({o['median_cpu_ms']:5.1f})"
+        lines.append(row)
+    return "\n".join(lines)
