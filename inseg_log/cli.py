@@ -1,7 +1,7 @@
 """inseg-log: record, replay, compare and view the incremental class discovery pipeline.
 
 Exit codes: 0 success, 1 a comparison found differences or a run failed, 2 bad input or usage,
-3 a recovery that lost data, 130 interrupted.
+3 a recovery that lost data, 130 interrupted (Ctrl-C), 143 terminated (SIGTERM).
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ COMMANDS = (
     "info",
     "synth",
     "recover",
+    "check",
     "replay",
     "diff",
     "view",
@@ -64,14 +65,35 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         code = args.handler(args)
     except InsegError as exc:
-        print(f"inseg-log {args.command}: error: {exc}", file=sys.stderr)
+        print(f"inseg-log {args.command}: error: {_one_line(exc)}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print(f"inseg-log {args.command}: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:
         return 0
+    except OSError as exc:  # permissions, full or read-only disks, I/O errors: a failed run
+        from inseg_log.errors import os_error_line
+
+        print(f"inseg-log {args.command}: error: {os_error_line(exc)}", file=sys.stderr)
+        return 1
+    except Exception as exc:  # a bug: still one line (INSEG_LOG_TRACEBACK=1 shows where)
+        import os
+
+        if os.environ.get("INSEG_LOG_TRACEBACK"):
+            raise
+        print(
+            f"inseg-log {args.command}: internal error: {type(exc).__name__}: {_one_line(exc)} "
+            "(set INSEG_LOG_TRACEBACK=1 for the traceback)",
+            file=sys.stderr,
+        )
+        return 1
     return int(code or 0)
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0][:500] if text else type(exc).__name__
 
 
 if __name__ == "__main__":

@@ -34,7 +34,23 @@ from inseg_log.manifest import (
 )
 from inseg_log.registry import known_classes, schema_difference
 
-_READ_ERRORS = (McapError, struct.error, EOFError, ValueError, OSError, KeyError, IndexError)
+_READ_ERRORS: tuple[type[BaseException], ...] = (
+    McapError,
+    struct.error,
+    EOFError,
+    ValueError,  # includes mcap's CRCValidationError
+    OSError,
+    KeyError,
+    IndexError,
+)
+try:  # a corrupt zstd chunk raises zstandard's own error type
+    import zstandard
+
+    _READ_ERRORS += (zstandard.ZstdError,)
+except ImportError:  # pragma: no cover - zstandard is a dependency
+    pass
+#: lz4 reports corrupt frames as RuntimeError; caught only around chunk reads
+_CHUNK_ERRORS = (*_READ_ERRORS, RuntimeError)
 
 
 @dataclass(frozen=True)
@@ -98,7 +114,7 @@ class Recording:
             if magic != b"\x89MCAP0\r\n":
                 raise RecordingError(f"{path}: not an MCAP file")
             stream.seek(0)
-            reader = make_reader(stream)
+            reader = make_reader(stream, validate_crcs=True)  # every chunk read is checked
             if not isinstance(reader, SeekingReader):  # pragma: no cover - files seek
                 raise RecordingError(f"{path}: cannot seek")
             try:
@@ -214,10 +230,30 @@ class Recording:
                 ending_before=end_ns,
                 log_time_order=True,
             )
-        except _READ_ERRORS as exc:
-            raise RecordingError(
-                f"{self.path}: corrupt data ({type(exc).__name__}: {exc})"
-            ) from None
+        except _CHUNK_ERRORS as exc:
+            raise RecordingError(self._corruption_line(exc)) from None
+
+    def _corruption_line(self, exc: BaseException) -> str:
+        """One line naming the first damaged chunk of the file (found by a scan)."""
+        from inseg_log.recorder.scan import ScanState, open_input, scan
+
+        state = ScanState()
+        try:
+            with open_input(self.path) as f:
+                for _ in scan(f, state):
+                    if state.bad_chunks:
+                        break
+        except Exception:  # the scan is only for the message
+            pass
+        where = (
+            state.bad_chunks[0].describe()
+            if state.bad_chunks
+            else f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+        )
+        return (
+            f"{self.path}: corrupt data: {where}; `inseg-log recover {self.path} -o FIXED.mcap` "
+            "salvages the intact chunks"
+        )
 
     def decode(self, schema: Schema | None, data: bytes) -> Any:
         if schema is None:

@@ -57,8 +57,18 @@ def describe(rec: Recording) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from inseg_log.errors import RecordingError
+    from inseg_log.recorder.check import check_file
+
     with Recording.open(args.file) as rec:
         info = describe(rec)
+    damage = check_file(args.file).problems  # every chunk's CRC, not only the ones read above
+    if damage:
+        raise RecordingError(
+            f"{args.file}: damaged: {damage[0]}"
+            + (f" (+{len(damage) - 1} more)" if len(damage) > 1 else "")
+            + f"; `inseg-log recover {args.file} -o FIXED.mcap` salvages the intact chunks"
+        )
     if args.json:
         print(json.dumps(info, indent=2))
         return 0

@@ -1,0 +1,84 @@
+"""Verify a recording end to end: every record read, every CRC checked, the index consistent."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mcap.records import Channel, Message
+
+from inseg_log.recorder.scan import ScanState, open_input, scan
+
+
+@dataclass
+class CheckReport:
+    path: Path
+    bytes: int = 0
+    chunks: int = 0
+    messages: int = 0
+    channels: int = 0
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "file": str(self.path),
+            "bytes": self.bytes,
+            "chunks": self.chunks,
+            "messages": self.messages,
+            "channels": self.channels,
+            "ok": self.ok,
+            "problems": self.problems,
+        }
+
+
+def check_file(path: Path) -> CheckReport:
+    """Read all of ``path``; the report lists every damaged part (empty when intact).
+
+    Checks: chunk CRCs and decompression, the data section CRC, the summary CRC, a footer, and
+    that the summary's message counts match the messages actually read.
+    """
+    path = Path(path)
+    report = CheckReport(path=path)
+    state = ScanState()
+    per_channel: dict[int, int] = {}
+    channel_ids: set[int] = set()
+    with open_input(path) as f:
+        for event in scan(f, state):
+            if isinstance(event.record, Message):
+                report.messages += 1
+                per_channel[event.record.channel_id] = (
+                    per_channel.get(event.record.channel_id, 0) + 1
+                )
+            elif isinstance(event.record, Channel):
+                channel_ids.add(event.record.id)
+        summary = _statistics(f)
+    report.bytes = state.size
+    report.chunks = state.chunks
+    report.channels = len(channel_ids | set(state.summary_channels))
+    report.problems = state.problems
+    if summary is not None and not state.bad_chunks and not state.breaks:
+        for cid, count in sorted(summary.items()):
+            if per_channel.get(cid, 0) != count:
+                report.problems.append(
+                    f"channel {cid}: the index counts {count} messages, "
+                    f"the file holds {per_channel.get(cid, 0)}"
+                )
+    return report
+
+
+def _statistics(f: Any) -> dict[int, int] | None:
+    from mcap.reader import SeekingReader
+
+    try:
+        f.seek(0)
+        summary = SeekingReader(f).get_summary()
+    except Exception:  # the scan reports a damaged summary
+        return None
+    if summary is None or summary.statistics is None:
+        return None
+    return dict(summary.statistics.channel_message_counts)
