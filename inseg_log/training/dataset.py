@@ -10,6 +10,11 @@ Layout (as written by ``inseg_log.sources.sequence_writer.write_sequence``)::
             frame-000000.depth.png # (ignored here)
             ...
 
+A root may also be a labelled-dataset source spec (``nyuv2:PATH.mat[,split=train]``,
+``sunrgbd:PATH``, ``scannet:SCENE`` or a folder of scenes; ``inseg_log.sources.labelled``): its
+frames become ``SourceFrame`` items whose ``gt_class`` (already mapped to the 13 classes) gives
+the targets through the same ``class_ids_to_targets``.
+
 A frame is used when both its ``.color`` image and ``.class.png`` exist. Class ids map to training
 targets (uint8) by ``class_ids_to_targets``: ``TRAINED_CLASSES`` -> 0..8 in that order;
 ``NOVEL_CLASSES`` (ceiling, picture, tv, window) and 0 = unknown -> ``IGNORE_INDEX`` (255), so
@@ -24,7 +29,9 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -77,6 +84,76 @@ class LabelledFrame:
     sequence: Path
 
 
+@dataclass(frozen=True)
+class SourceFrame:
+    """Frame ``index`` of a labelled-dataset reader opened from ``spec``; ``sequence`` names the
+    scene (the spec itself for NYU / SUN RGB-D single images, so they split by frame)."""
+
+    spec: str
+    index: int
+    sequence: Path
+
+
+_LABELLED_KINDS = ("nyuv2", "sunrgbd", "scannet")  # inseg_log.sources.labelled.LABELLED_KINDS
+
+
+def is_source_spec(root: str | Path) -> bool:
+    """True when ``root`` is a labelled-dataset spec (``nyuv2:...``) rather than a folder."""
+    kind, sep, _ = str(root).partition(":")
+    return bool(sep) and kind.strip().lower() in _LABELLED_KINDS
+
+
+@lru_cache(maxsize=32)
+def open_reader(spec: str, width: int = 320, height: int = 240) -> Any:
+    """The reader of ``spec`` at ``width`` x ``height`` (cached: readers index files once).
+
+    Raises:
+        ValueError: one line, for a bad spec or layout.
+    """
+    from inseg_log.errors import InsegError
+    from inseg_log.sources.errors import SourceError
+    from inseg_log.sources.labelled import open_labelled
+    from inseg_log.sources.spec import parse_spec
+
+    try:
+        kind, path, options = parse_spec(spec)
+        return open_labelled(kind, Path(str(path)), width, height, **options)
+    except (SourceError, InsegError) as exc:
+        raise ValueError(str(exc)) from None
+    except TypeError as exc:
+        raise ValueError(f"invalid options in {spec!r}: {exc}") from None
+
+
+def source_frames(spec: str) -> list[SourceFrame]:
+    """The labelled frames of a dataset spec. A ``scannet:`` folder without ``color/`` stands for
+    every scene folder below it (one spec per scene, sorted).
+
+    Raises:
+        ValueError: bad spec or layout, or a dataset without class labels.
+    """
+    from inseg_log.sources.spec import parse_spec
+
+    kind, path, _ = parse_spec(spec)
+    folder = Path(str(path)).expanduser()
+    if kind == "scannet" and folder.is_dir() and not (folder / "color").is_dir():
+        _, _, options = spec.partition(",")
+        scenes = sorted(p.parent for p in folder.glob("*/color") if p.is_dir())
+        if not scenes:
+            raise ValueError(f"{folder}: no ScanNet scene folder (SCENE/color/, depth/, ...)")
+        return [
+            f
+            for scene in scenes
+            for f in source_frames(f"scannet:{scene}" + (f",{options}" if options else ""))
+        ]
+    reader = open_reader(spec)
+    if not reader.describe().get("has_class_labels", True):
+        raise ValueError(
+            f"{spec}: no class labels to train on (SUN RGB-D needs FRAME/label37/, ScanNet "
+            "needs label-filt/)"
+        )
+    return [SourceFrame(spec=spec, index=i, sequence=Path(spec)) for i in range(len(reader))]
+
+
 def find_labelled_frames(root: Path) -> list[LabelledFrame]:
     """All labelled frames under ``root`` (recursively), sorted by path.
 
@@ -84,6 +161,8 @@ def find_labelled_frames(root: Path) -> list[LabelledFrame]:
         FileNotFoundError: ``root`` is not a directory.
         ValueError: a ``.class.png`` has no matching colour image.
     """
+    if is_source_spec(root):
+        return source_frames(str(root))  # type: ignore[return-value]
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"training data folder not found: {root}")
@@ -108,7 +187,7 @@ def sequence_seed(sequence: Path) -> int | None:
 
 
 def read_labelled_frame(
-    frame: LabelledFrame, width: int, height: int
+    frame: LabelledFrame | SourceFrame, width: int, height: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """Read one frame at ``width`` x ``height``.
 
@@ -117,6 +196,8 @@ def read_labelled_frame(
         targets: (height, width) uint8 training targets (nearest-resampled), see
         ``class_ids_to_targets``.
     """
+    if isinstance(frame, SourceFrame):
+        return _read_source_frame(frame, width, height)
     bgr = cv2.imread(str(frame.color), cv2.IMREAD_COLOR)
     class_ids = cv2.imread(str(frame.label), cv2.IMREAD_UNCHANGED)
     if bgr is None or class_ids is None:
@@ -129,7 +210,32 @@ def read_labelled_frame(
     if color.shape[:2] != (height, width):
         color = cv2.resize(color, (width, height), interpolation=cv2.INTER_AREA)
         class_ids = cv2.resize(class_ids, (width, height), interpolation=cv2.INTER_NEAREST)
-    return color, class_ids_to_targets(class_ids)
+    return color, _targets(class_ids, str(frame.label))
+
+
+def _targets(class_ids: np.ndarray, where: str) -> np.ndarray:
+    """``class_ids_to_targets`` with a one-line error naming the frame whose classes do not fit."""
+    try:
+        return class_ids_to_targets(class_ids)
+    except ValueError as exc:
+        raise ValueError(
+            f"{where}: {exc}; labels must be the 13 classes of inseg_log.classes (raw NYU, NYU40, "
+            "SUN RGB-D 37 or ScanNet ids: read them with nyuv2:, sunrgbd: or scannet:)"
+        ) from None
+
+
+def _read_source_frame(
+    frame: SourceFrame, width: int, height: int
+) -> tuple[np.ndarray, np.ndarray]:
+    from inseg_log.sources.errors import SourceError
+
+    try:
+        data = open_reader(frame.spec, width, height).frame(frame.index)
+    except SourceError as exc:
+        raise ValueError(str(exc)) from None
+    if data.gt_class is None:
+        raise ValueError(f"{frame.spec} frame {frame.index}: no class labels")
+    return data.color, _targets(data.gt_class, f"{frame.spec} frame {frame.index}")
 
 
 class AugmentConfig(BaseModel):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -26,7 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from tqdm import tqdm
 
 from inseg_log.algorithms.unet import CHECKPOINT_FORMAT, UNet, UNetConfig
-from inseg_log.classes import TRAINED_CLASSES
+from inseg_log.classes import CLASS_NAMES, NOVEL_CLASSES, TRAINED_CLASSES
 from inseg_log.training.dataset import (
     IGNORE_INDEX,
     AugmentConfig,
@@ -36,6 +37,7 @@ from inseg_log.training.dataset import (
     read_labelled_frame,
     sequence_seed,
 )
+from inseg_log.training.resume import load_resume, resume_path, save_resume
 
 
 class TrainConfig(BaseModel):
@@ -82,6 +84,14 @@ class TrainConfig(BaseModel):
         "max_class_weight; 'none' is plain cross-entropy.",
     )
     max_class_weight: float = Field(default=10.0, ge=1.0)
+    init: Path | None = Field(
+        default=None,
+        description="Checkpoint whose weights start the training (fine-tuning); its "
+        "architecture replaces unet.",
+    )
+    checkpoint_every: int = Field(
+        default=200, gt=0, description="Optimiser steps between writes of OUTPUT.resume."
+    )
 
     @model_validator(mode="after")
     def _check(self) -> TrainConfig:
@@ -273,6 +283,10 @@ def save_checkpoint(
             "data": data,
             "metrics": [m.model_dump(mode="json") for m in metrics],
             "classes": list(TRAINED_CLASSES),
+            "class_names": list(CLASS_NAMES),  # the 13 GT ids (inseg_log.classes)
+            "ignored_classes": ["unknown", *NOVEL_CLASSES],  # never seen by the loss
+            "augment": config.augment.model_dump(mode="json"),
+            "init": None if config.init is None else str(config.init),
             "torch_version": str(torch.__version__),
         },
         path,
@@ -286,12 +300,20 @@ def _lr_factor(step: int, total: int, warmup: int) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
-def train(config: TrainConfig, progress: bool = True) -> TrainResult:
+def train(
+    config: TrainConfig,
+    progress: bool = True,
+    resume: bool = False,
+    on_step: Callable[[int], None] | None = None,
+) -> TrainResult:
     """Train a U-Net on labelled frames and optionally save a checkpoint.
 
     Args:
         config: data, optimisation and architecture settings.
-        progress: show a tqdm bar and print per-epoch validation metrics.
+        progress: show a tqdm bar (loss, validation mIoU) and print per-epoch metrics.
+        resume: continue from ``OUTPUT.resume`` (``inseg_log.training.resume``); needs
+            ``config.output``.
+        on_step: called with the number of optimiser steps done after each step.
 
     Returns:
         The trained model (eval mode, CPU), the per-epoch metrics and the checkpoint path.
@@ -323,8 +345,13 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
     device = torch.device(config.device)
     steps = config.steps_per_epoch or math.ceil(len(train_set) / config.batch_size)
     weight = None
+    counts = class_pixel_counts(train_set)
+    if counts.sum() == 0:
+        raise ValueError(
+            f"the {len(train_set)} training frames hold no pixel of the trained classes "
+            f"({', '.join(TRAINED_CLASSES)}): their labels do not fit inseg_log.classes"
+        )
     if config.class_weighting == "inverse_sqrt":
-        counts = class_pixel_counts(train_set)
         weights = inverse_sqrt_weights(counts, config.max_class_weight)
         data["train"]["class_pixels"] = dict(zip(TRAINED_CLASSES, counts.tolist(), strict=True))
         data["class_weights"] = dict(zip(TRAINED_CLASSES, weights.tolist(), strict=True))
@@ -339,7 +366,10 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
     try:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)
-            model = UNet(config.unet).to(device=device, memory_format=torch.channels_last)
+            model = UNet(config.unet)
+        if config.init is not None:
+            model, config = _init_from(config)
+        model = model.to(device=device, memory_format=torch.channels_last)
         optimiser = torch.optim.AdamW(
             model.parameters(), lr=config.lr, weight_decay=config.weight_decay
         )
@@ -347,35 +377,99 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
         scheduler = torch.optim.lr_scheduler.LambdaLR(
             optimiser, lambda s: _lr_factor(s, total_steps, warmup)
         )
-        bar = tqdm(total=total_steps, disable=not progress, desc="train", unit="step")
-        for epoch in range(config.epochs):
-            started = time.perf_counter()
-            model.train()
-            order = epoch_order(len(train_set), steps * config.batch_size, config.seed, epoch)
-            losses = []
-            for step in range(steps):
-                indices = order[step * config.batch_size : (step + 1) * config.batch_size]
-                images, targets = _load_batch(train_set, indices, epoch, device)
-                logits, _ = model(images)
-                loss = masked_cross_entropy(logits, targets, weight)
-                optimiser.zero_grad(set_to_none=True)
-                loss.backward()
-                optimiser.step()
-                scheduler.step()
-                losses.append(float(loss.detach()))
-                bar.update(1)
-                bar.set_postfix(loss=f"{losses[-1]:.3f}", epoch=epoch)
-            metrics.append(_epoch_metrics(model, val_set, config, device, epoch, losses, started))
-            if progress:
-                tqdm.write(_format_metrics(metrics[-1]))
-        bar.close()
+        resume_file = None if config.output is None else resume_path(config.output)
+        start_epoch, start_step, start_losses = 0, 0, []
+        if resume:
+            if resume_file is None:
+                raise ValueError("resuming needs the checkpoint path (output)")
+            state = load_resume(resume_file, config.model_dump(mode="json"), data)
+            model.load_state_dict(state["model_state"])
+            optimiser.load_state_dict(state["optimiser_state"])
+            scheduler.load_state_dict(state["scheduler_state"])
+            metrics = [EpochMetrics.model_validate(m) for m in state["metrics"]]
+            start_epoch, start_step = int(state["epoch"]), int(state["step"])
+            start_losses = list(state["losses"])
+
+        def snapshot(epoch: int, step: int, losses: list[float]) -> None:
+            if resume_file is not None:
+                save_resume(resume_file, {
+                    "config": config.model_dump(mode="json"), "data": data,
+                    "model_state": model.state_dict(), "optimiser_state": optimiser.state_dict(),
+                    "scheduler_state": scheduler.state_dict(), "epoch": epoch, "step": step,
+                    "losses": list(losses), "metrics": [m.model_dump(mode="json") for m in metrics],
+                })  # fmt: skip
+
+        bar = tqdm(
+            total=total_steps, initial=start_epoch * steps + start_step, disable=not progress,
+            desc="train", unit="step", dynamic_ncols=True,
+        )  # fmt: skip
+        val_text = "-"
+        position = (start_epoch, start_step, start_losses)
+        try:
+            for epoch in range(start_epoch, config.epochs):
+                started = time.perf_counter()
+                model.train()
+                order = epoch_order(len(train_set), steps * config.batch_size, config.seed, epoch)
+                first = start_step if epoch == start_epoch else 0
+                losses = list(start_losses) if epoch == start_epoch else []
+                position = (epoch, first, losses)
+                for step in range(first, steps):
+                    indices = order[step * config.batch_size : (step + 1) * config.batch_size]
+                    images, targets = _load_batch(train_set, indices, epoch, device)
+                    logits, _ = model(images)
+                    loss = masked_cross_entropy(logits, targets, weight)
+                    optimiser.zero_grad(set_to_none=True)
+                    loss.backward()
+                    optimiser.step()
+                    scheduler.step()
+                    losses.append(float(loss.detach()))
+                    position = (epoch, step + 1, losses)
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{losses[-1]:.3f}", val_miou=val_text, epoch=epoch)
+                    done = epoch * steps + step + 1
+                    if done % config.checkpoint_every == 0:
+                        snapshot(epoch, step + 1, losses)
+                    if on_step is not None:
+                        on_step(done)
+                metrics.append(
+                    _epoch_metrics(model, val_set, config, device, epoch, losses, started)
+                )
+                position = (epoch + 1, 0, [])
+                snapshot(epoch + 1, 0, [])
+                miou = metrics[-1].val_miou
+                val_text = "-" if math.isnan(miou) else f"{100 * miou:.1f}"
+                bar.set_postfix(loss=f"{losses[-1]:.3f}", val_miou=val_text, epoch=epoch)
+                if progress:
+                    tqdm.write(_format_metrics(metrics[-1]))
+        except KeyboardInterrupt:
+            snapshot(*position)
+            raise
+        finally:
+            bar.close()
     finally:
         torch.set_num_threads(threads_before)
         torch.use_deterministic_algorithms(deterministic_before)
     model = model.cpu().to(memory_format=torch.contiguous_format).eval()
     if config.output is not None:
         save_checkpoint(config.output, model, config, data, metrics)
+        resume_path(config.output).unlink(missing_ok=True)
     return TrainResult(model=model, metrics=metrics, checkpoint=config.output, data=data)
+
+
+def _init_from(config: TrainConfig) -> tuple[UNet, TrainConfig]:
+    """The network of checkpoint ``config.init`` (fine-tuning) and the config with its
+    architecture; one-line ValueError for a checkpoint of other classes or format."""
+    from inseg_log.algorithms.unet import load_checkpoint
+
+    assert config.init is not None
+    try:
+        model, _ = load_checkpoint(config.init)
+    except FileNotFoundError as exc:
+        raise ValueError(str(exc)) from None
+    except (KeyError, RuntimeError) as exc:
+        message = f"{config.init}: not a usable U-Net checkpoint ({exc})"
+        raise ValueError(message.splitlines()[0]) from None
+    return model, config.model_copy(update={"unet": model.config})
 
 
 def _epoch_metrics(
