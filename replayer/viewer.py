@@ -66,6 +66,7 @@ from inseg_log.replayer.viewer_serve import (
     confirm_listening,
     make_server_sink,
     resolve_port,
+    wait_for_stop,
 )
 
 #: Entropy heat map range: 0 .. ln(9) nats (uniform over the 9 trained classes).
@@ -786,10 +787,19 @@ class LiveViewer:
             self.logger.log_map()
             self.logger.rec.flush()
 
-    def close(self) -> None:
-        """``finish``, then disconnect: a gRPC server stops and releases its port."""
+    def close(self, keep_serving: bool = False) -> None:
+        """``finish``, then disconnect the stream.
+
+        With ``keep_serving`` a gRPC server first serves on until Ctrl-C or SIGTERM. rerun 0.41
+        stops the server at the disconnect only once no viewer is connected; the CLI exits right
+        after, which closes it (and releases the port) in every case.
+        """
         if self.logger is not None:
             self.finish()
+            if keep_serving and self.server is not None:
+                wait_for_stop(
+                    f"recording finished; still serving {self.server.url} until Ctrl-C (or SIGTERM)"
+                )
             self.logger.rec.disconnect()
             self.logger = None
 

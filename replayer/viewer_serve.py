@@ -12,7 +12,7 @@ refuses a taken port with one line, and checks that the server really listens be
     sink, url = start_server(options)             # raises ServeError when it cannot listen
     rec.set_sinks(sink, default_blueprint=...)
     wait_for_stop()                               # until Ctrl-C or SIGTERM
-    rec.disconnect()                              # the server stops, the port is released
+    rec.disconnect()      # the server stops once no viewer is connected (or the process exits)
 """
 
 from __future__ import annotations

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import signal
+import sys
 from pathlib import Path
 
 from inseg_log.commands.common import add_config_options, command_line, config_from_args
@@ -32,9 +33,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--rerun",
         nargs="?",
         const="spawn",
-        metavar="PATH.rrd|spawn",
-        help="also show the run in rerun: spawn a viewer (default) or write an .rrd",
+        metavar="PATH.rrd|spawn|serve",
+        help="also show the run in rerun: spawn a viewer (default), write an .rrd, or serve it "
+        "over gRPC (127.0.0.1 unless --rerun-bind; kept serving after the run until Ctrl-C)",
     )
+    from inseg_log.commands.view import add_serve_options
+
+    add_serve_options(parser, prefix="rerun-")
     add_config_options(parser)
 
 
@@ -43,6 +48,9 @@ def run(args: argparse.Namespace) -> int:
     from inseg_log.recorder.writer import check_output
 
     config = config_from_args(args)
+    from inseg_log.warmup import start_warmup
+
+    start_warmup(say=lambda text: print(f"inseg-log record: {text}", file=sys.stderr))
     if args.frames is not None and args.frames < 1:
         raise ConfigError(f"--frames must be >= 1, got {args.frames}")
     _, source_path, _ = parse_spec(args.source)
@@ -64,7 +72,9 @@ def run(args: argparse.Namespace) -> int:
 
         if args.rerun not in ("spawn", "serve"):
             check_output(Path(args.rerun), args.force)
-        viewer = make_live_viewer(args.rerun)
+        from inseg_log.commands.view import serve_options_from
+
+        viewer = make_live_viewer(args.rerun, serve=serve_options_from(args, "rerun-"))
 
         def on_frame(ctx, inputs, result):  # type: ignore[no-redef]
             progress.update(ctx, inputs, result)
@@ -85,8 +95,10 @@ def run(args: argparse.Namespace) -> int:
             summary = recorder.run_all()
         finally:
             if viewer is not None:
-                viewer.close()
-    print_summary(summary)
+                viewer.finish()
+    print_summary(summary, progress.first_done)
+    if viewer is not None:  # a gRPC server keeps serving the finished run until Ctrl-C
+        viewer.close(keep_serving=not summary.interrupted)
     if args.frames is not None and summary.frames < args.frames and not summary.interrupted:
         print(f"  the source ended after {summary.frames} frames (--frames {args.frames})")
     if summary.signal == signal.SIGTERM:

@@ -6,8 +6,6 @@ import argparse
 import sys
 from pathlib import Path
 
-from inseg_log.errors import OutputExistsError
-
 
 def add_serve_options(parser: argparse.ArgumentParser, prefix: str = "") -> None:
     """``--bind``, ``--port`` and ``--server-memory-limit`` (``prefix`` e.g. "rerun-")."""
@@ -120,16 +118,27 @@ def run(args: argparse.Namespace) -> int:
     from inseg_log.replayer.viewer_serve import wait_for_stop
 
     frames = parse_frame_range(args.frames)
+    _check_frames(args.recording, args.frames, frames)
     config = viewer_config_from(args)
+    tmp = None
     if args.save is not None:
-        if args.save.exists() and not args.force:
-            raise OutputExistsError(f"{args.save} exists; pass --force to overwrite it")
-        sink = Sink(save=args.save)
+        from inseg_log.recorder.writer import check_output, temporary_path
+
+        check_output(args.save, args.force, inputs=[args.recording])
+        tmp = temporary_path(args.save)  # renamed to --save once complete
+        sink = Sink(save=tmp)
     elif args.serve:
         sink = Sink(serve=serve_options_from(args))
     else:
         sink = Sink(spawn=True)
-    summary = view_recording(args.recording, sink, frames, config)
+    try:
+        summary = view_recording(args.recording, sink, frames, config)
+    except BaseException:
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
+        raise
+    if tmp is not None:
+        tmp.replace(args.save)
     print(
         f"{summary.frames} frames in {summary.seconds:.1f} s "
         f"({summary.frames_per_second:.1f} frames/s)" + (f" -> {args.save}" if args.save else ""),
@@ -140,6 +149,30 @@ def run(args: argparse.Namespace) -> int:
             url = summary.server.url if summary.server else ""
             wait_for_stop(f"all frames sent; serving {url} until Ctrl-C (or SIGTERM)")
         finally:
-            summary.stream.disconnect()  # the server stops and releases the port
+            # rerun stops the server here once no viewer is connected; exiting closes it anyway.
+            summary.stream.disconnect()
         print("server stopped", file=sys.stderr)
     return 0
+
+
+def _check_frames(recording: Path, text: str | None, selection: slice) -> None:
+    """Refuse empty or out-of-range ``--frames`` as replay, diff and eval do (ConfigError)."""
+    from inseg_log.errors import ConfigError, RecordingError
+    from inseg_log.replayer.reader import Recording
+    from inseg_log.replayer.viewer import select_frames
+
+    if text is None:
+        return
+    if ":" in text:
+        from inseg_log.replayer.replay import FrameRange
+
+        FrameRange.parse(text)  # empty (B <= A) or negative ranges
+    with Recording.open(recording) as rec:
+        frames = rec.frames
+    if frames and not select_frames(frames, selection):
+        raise RecordingError(
+            f"--frames {text}: out of range: the recording's frames are "
+            f"{frames[0]}..{frames[-1]} ({len(frames)} frames)"
+        )
+    if not frames:
+        raise ConfigError(f"--frames {text}: {recording} has no frames")
