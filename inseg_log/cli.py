@@ -63,6 +63,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        refuse_output_over_input(args)
         code = args.handler(args)
     except InsegError as exc:
         print(f"inseg-log {args.command}: error: {_one_line(exc)}", file=sys.stderr)
@@ -89,6 +90,44 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         return 1
     return int(code or 0)
+
+
+#: Options that name files a command writes, and files (or source specs) it reads.
+OUTPUT_OPTIONS = ("output", "ply", "save", "json", "markdown", "plot", "memory_plot", "rerun")
+INPUT_OPTIONS = ("recording", "file", "input", "a", "b", "depth_only", "config", "source")
+
+
+def refuse_output_over_input(args: argparse.Namespace) -> None:
+    """Every command: an output that is one of its inputs (same file after resolving links) is
+    refused before anything runs, whatever ``--force`` says (SameFileError, exit 2)."""
+    from pathlib import Path
+
+    from inseg_log.errors import SameFileError
+    from inseg_log.recorder.writer import same_file
+
+    inputs: list[Path] = []
+    for name in INPUT_OPTIONS:
+        value = getattr(args, name, None)
+        if isinstance(value, str) and name == "source":  # a source spec: kind:PATH[,options]
+            from inseg_log.sources.spec import parse_spec
+
+            try:
+                value = parse_spec(value)[1]
+            except InsegError:
+                value = None
+        if isinstance(value, str | Path) and str(value):
+            inputs.append(Path(value))
+    for name in OUTPUT_OPTIONS:
+        value = getattr(args, name, None)
+        if not isinstance(value, str | Path) or str(value) in ("", "spawn", "serve", "-"):
+            continue
+        for source in inputs:
+            if same_file(Path(value), source):
+                option = "--" + name.replace("_", "-")
+                raise SameFileError(
+                    f"{option} {value} is the input {source}: choose another output "
+                    "(inputs are never overwritten, not even with --force)"
+                )
 
 
 def _one_line(exc: BaseException) -> str:

@@ -23,8 +23,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from inseg_log.recorder.writer import check_output
     from inseg_log.replayer.map_export import export_map
 
+    check_output(args.ply, args.force, inputs=[args.recording])  # never the recording itself
     summary = export_map(args.recording, args.ply, args.color, args.frame, args.force)
     print(
         f"{summary.points} points from {summary.frames} frames -> {summary.path}", file=sys.stderr
