@@ -16,7 +16,9 @@ References:
 
 from __future__ import annotations
 
+import itertools
 import re
+import sys
 from collections.abc import Iterator
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
@@ -55,6 +57,9 @@ TUM_MAX_DIFFERENCE_S = 0.02  # associate.py default
 SEVEN_SCENES_FRAME_PERIOD_NS = 33_333_333
 
 TumCamera = Literal["auto", "fr1", "fr2", "fr3", "ros"]
+TumOrder = Literal["time", "listed"]
+# With order=listed and timestamps that do not increase, frame k is stamped k / 30 s.
+LISTED_FRAME_PERIOD_NS = 33_333_333
 
 
 # --------------------------------------------------------------------------- shared helpers
@@ -232,22 +237,55 @@ def _require_folder(path: str | Path, kind: str) -> Path:
 # --------------------------------------------------------------------------- TUM / ICL
 
 
+def _is_number(text: str) -> bool:
+    try:
+        Decimal(text)
+    except InvalidOperation:
+        return False
+    return True
+
+
+def _list_lines(path: Path, fields: int) -> Iterator[tuple[int, list[str]]]:
+    """(line number, fields) of a TUM-style list: blank lines and ``#`` comments skipped;
+    whitespace or commas separate fields; a first line whose first field is not a number is a
+    column header (``timestamp filename``, as some dump scripts write) and skipped too."""
+    first = True
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.replace(",", " ").split()
+        if first and parts and not _is_number(parts[0]):
+            first = False
+            continue
+        first = False
+        if len(parts) < fields:
+            raise SourceError(
+                f"{path}:{number}: expected {fields} fields "
+                f"({'timestamp filename' if fields == 2 else 't1 file1 t2 file2'}), got {line!r}"
+            )
+        yield number, parts
+
+
+def list_file_name(name: str) -> str:
+    """A file name as listed (``./rgb/1.png``, ``rgb\\1.png``) -> ``rgb/1.png``."""
+    name = name.replace("\\", "/")
+    while name.startswith("./"):
+        name = name[2:]
+    return name
+
+
 def read_tum_list(path: Path) -> tuple[list[int], list[str]]:
-    """Parse ``rgb.txt`` / ``depth.txt``: lines ``timestamp filename``, ``#`` comments.
+    """Parse ``rgb.txt`` / ``depth.txt``: lines ``timestamp filename``, ``#`` comments, an
+    optional header line (see ``_list_lines``); ``./`` prefixes are dropped from file names.
 
     Returns (timestamps in ns, relative file names) in file order.
     """
     times: list[int] = []
     names: list[str] = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.split()
-        if len(parts) < 2:
-            raise SourceError(f"{path}:{number}: expected 'timestamp filename', got {line!r}")
+    for number, parts in _list_lines(path, 2):
         times.append(seconds_text_to_ns(parts[0], f"{path}:{number}"))
-        names.append(parts[1])
+        names.append(list_file_name(parts[1]))
     return times, names
 
 
@@ -259,15 +297,9 @@ def read_tum_associations(path: Path) -> tuple[list[int], list[str], list[int], 
     Returns (rgb ns, rgb names, depth ns, depth names).
     """
     rgb_t, rgb_n, dep_t, dep_n = [], [], [], []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.split()
-        if len(parts) < 4:
-            raise SourceError(f"{path}:{number}: expected 't1 file1 t2 file2', got {line!r}")
-        first = (seconds_text_to_ns(parts[0], f"{path}:{number}"), parts[1])
-        second = (seconds_text_to_ns(parts[2], f"{path}:{number}"), parts[3])
+    for number, parts in _list_lines(path, 4):
+        first = (seconds_text_to_ns(parts[0], f"{path}:{number}"), list_file_name(parts[1]))
+        second = (seconds_text_to_ns(parts[2], f"{path}:{number}"), list_file_name(parts[3]))
         rgb, dep = (second, first) if "depth" in parts[1].lower() else (first, second)
         rgb_t.append(rgb[0])
         rgb_n.append(rgb[1])
@@ -378,6 +410,19 @@ class TumRgbdSequence(_IndexedSequence):
     (optionally interpolated); frames without one get ``gt_pose=None``. Frame timestamps are
     the rgb.txt timestamps (exact decimal conversion to ns).
 
+    ``order="listed"`` (``tum:PATH,order=listed``) takes the frames in the order the lists give
+    them, for lists whose timestamps are relative, reset or not monotonic (the default sorts
+    frames by timestamp, says so when that changes their order, and refuses equal
+    timestamps, naming this option): rgb and depth lines
+    are paired line by line when both lists have the same length (else by nearest timestamp as
+    above), and when the listed rgb stamps do not strictly increase the frames are re-stamped
+    ``k * 33_333_333`` ns (30 Hz; the listed stamp stays in ``extras["listed_stamp_ns"]`` and
+    is the one matched against ground truth).
+
+    ``skip_missing=True`` leaves out frames whose color or depth file is missing, empty or
+    unreadable, each recorded in ``skipped`` with its reason (and announced on stderr when
+    opened through ``open_source``); by default the first such file is a one-line error.
+
     Intrinsics, first match wins: the ``intrinsics`` argument; a ``camera.txt`` in the folder
     (see ``read_intrinsics_file``); the ``camera`` preset (``"auto"`` picks fr1/fr2/fr3 from a
     ``freiburg1/2/3`` in the folder name, else the ROS default). Presets are for 640x480 and
@@ -398,35 +443,82 @@ class TumRgbdSequence(_IndexedSequence):
         max_difference: float = TUM_MAX_DIFFERENCE_S,
         gt_max_difference: float = TUM_MAX_DIFFERENCE_S,
         interpolate_gt: bool = False,
+        order: TumOrder = "time",
+        skip_missing: bool = False,
     ) -> None:
         self.path = _require_folder(path, self.kind)
         if depth_scale <= 0 or max_difference <= 0 or gt_max_difference < 0:
             raise SourceError("depth_scale and max_difference must be > 0")
+        if order not in ("time", "listed"):
+            raise SourceError(f"order must be 'time' or 'listed', got {order!r}")
         self.depth_scale = float(depth_scale)
         self.max_difference = float(max_difference)
+        self.order, self.skip_missing = order, bool(skip_missing)
+        self.skipped: list[dict[str, object]] = []
         rgb_t, rgb_n, dep_t, dep_n, self._lists = self._read_lists()
-        pairs = associate(
-            np.array(rgb_t, dtype=np.float64) * 1e-9,
-            np.array(dep_t, dtype=np.float64) * 1e-9,
-            max_difference,
-        )
-        pairs.sort(key=lambda p: (rgb_t[p[0]], p[0]))
-        self._timestamps = [rgb_t[i] for i, _ in pairs]
-        self._color_files = [self.path / rgb_n[i] for i, _ in pairs]
-        self._depth_files = [self.path / dep_n[j] for _, j in pairs]
+        self.pairing = "nearest stamp"
+        if order == "listed" and len(rgb_t) == len(dep_t):
+            pairs = [(i, i) for i in range(len(rgb_t))]
+            self.pairing = "line by line"
+        else:
+            pairs = associate(
+                np.array(rgb_t, dtype=np.float64) * 1e-9,
+                np.array(dep_t, dtype=np.float64) * 1e-9,
+                max_difference,
+            )
+        if order == "listed":
+            pairs.sort()
+        else:
+            pairs.sort(key=lambda p: (rgb_t[p[0]], p[0]))
         if not pairs:
             raise SourceError(
                 f"{self.path}: empty sequence ({len(rgb_t)} rgb and {len(dep_t)} depth entries, "
                 f"none within {max_difference} s of each other)"
             )
-        if any(b <= a for a, b in zip(self._timestamps, self._timestamps[1:], strict=False)):
-            raise SourceError(f"{self.path}: rgb timestamps are not strictly increasing")
-        for file in (
-            f for pair in zip(self._color_files, self._depth_files, strict=True) for f in pair
+        stamps = [rgb_t[i] for i, _ in pairs]
+        increasing = all(b > a for a, b in itertools.pairwise(stamps))
+        if not increasing and order == "time":  # equal stamps (e.g. a relative clock reset)
+            k = next(k for k in range(1, len(stamps)) if stamps[k] <= stamps[k - 1])
+            raise SourceError(
+                f"{self.path}: rgb timestamps are not strictly increasing ({rgb_n[pairs[k][0]]} "
+                f"is not later than {rgb_n[pairs[k - 1][0]]}); pass tum:PATH,order=listed to "
+                "take the frames in the lists' order"
+            )
+        self.notes: list[str] = []
+        if order == "time" and any(b < a for a, b in itertools.pairwise([i for i, _ in pairs])):
+            self.notes.append(
+                "frames taken in timestamp order, which is not the order the lists give "
+                "(pass order=listed to keep the lists' order)"
+            )
+        self.restamped = not increasing
+        self._listed_stamps = stamps
+        self._timestamps = (
+            [k * LISTED_FRAME_PERIOD_NS for k in range(len(stamps))] if self.restamped else stamps
+        )
+        self._color_files = [self.path / rgb_n[i] for i, _ in pairs]
+        self._depth_files = [self.path / dep_n[j] for _, j in pairs]
+        self._keep = list(range(len(pairs)))  # frames not skipped, in order
+        for k, (color_file, depth_file) in enumerate(
+            zip(self._color_files, self._depth_files, strict=True)
         ):
-            if not file.is_file():
-                raise SourceError(f"{self.path}: missing file {file.relative_to(self.path)}")
-        first = load_color(self._color_files[0])
+            for file in (color_file, depth_file):
+                problem = (
+                    "missing file"
+                    if not file.is_file()
+                    else ("empty file" if file.stat().st_size == 0 else "")
+                )
+                if not problem and self.skip_missing and not cv2.haveImageReader(str(file)):
+                    problem = "unreadable file (not an image)"  # header check, no decoding
+                if not problem:
+                    continue
+                if not self.skip_missing:
+                    raise SourceError(
+                        f"{self.path}: {problem} {self._rel(file)} (pass "
+                        f"tum:PATH,skip_missing=true to record the other frames)"
+                    )
+                self._skip(k, f"{problem} {self._rel(file)}")
+                break
+        first = self._first_color()
         native_h, native_w = first.shape[:2]
         self.native_intrinsics, self.intrinsics_source = self._choose_intrinsics(
             camera, intrinsics, native_w, native_h
@@ -437,8 +529,34 @@ class TumRgbdSequence(_IndexedSequence):
         self._poses: list[np.ndarray | None] = [None] * len(pairs)
         if self._gt_file is not None:
             gt_t, gt_p = read_tum_trajectory(self._gt_file)
-            query = np.array(self._timestamps, dtype=np.float64) * 1e-9
+            query = np.array(self._listed_stamps, dtype=np.float64) * 1e-9
             self._poses = lookup_poses(query, gt_t, gt_p, gt_max_difference, interpolate_gt)
+
+    def _rel(self, file: Path) -> str:
+        try:
+            return str(file.relative_to(self.path))
+        except ValueError:
+            return str(file)
+
+    def _skip(self, k: int, reason: str) -> None:
+        """Leave frame ``k`` (position in the lists) out, recording why."""
+        if k in self._keep:
+            self._keep.remove(k)
+        self.skipped.append(
+            {"what": "frame", "file": self._rel(self._color_files[k]), "reason": reason}
+        )
+
+    def _first_color(self) -> np.ndarray:
+        """The first readable color image (skipping unreadable ones with ``skip_missing``)."""
+        while self._keep:
+            k = self._keep[0]
+            try:
+                return load_color(self._color_files[k])
+            except SourceError as error:
+                if not self.skip_missing:
+                    raise
+                self._skip(k, f"unreadable: {error}")
+        raise SourceError(f"{self.path}: empty sequence (every frame skipped)")
 
     def _read_lists(self) -> tuple[list[int], list[str], list[int], list[str], str]:
         rgb_txt, depth_txt = self.path / "rgb.txt", self.path / "depth.txt"
@@ -480,24 +598,44 @@ class TumRgbdSequence(_IndexedSequence):
         return fit_intrinsics(base, width, height, str(self.path)), source
 
     def __len__(self) -> int:
-        return len(self._timestamps)
+        return len(self._keep)
 
     def _load(self, i: int) -> Frame:
-        color = load_color(self._color_files[i])
-        raw = load_uint16_png(self._depth_files[i], "depth")
-        where = f"{self.path} frame {i}"
-        self._resizer.check_size(color, f"color {self._color_files[i].name}", where)
-        self._resizer.check_size(raw, f"depth {self._depth_files[i].name}", where)
-        pose = self._poses[i]
+        """The ``i``-th frame not skipped; ``Frame.index`` is its position in the lists."""
+        return self._load_listed(self._keep[i])
+
+    def _load_listed(self, k: int) -> Frame:
+        color = load_color(self._color_files[k])
+        raw = load_uint16_png(self._depth_files[k], "depth")
+        where = f"{self.path} frame {k}"
+        self._resizer.check_size(color, f"color {self._color_files[k].name}", where)
+        self._resizer.check_size(raw, f"depth {self._depth_files[k].name}", where)
+        pose = self._poses[k]
+        extras: dict[str, object] = {"color_file": self._color_files[k].name}
+        if self.restamped:
+            extras["listed_stamp_ns"] = self._listed_stamps[k]
         return Frame(
-            index=i,
-            timestamp_ns=self._timestamps[i],
+            index=k,
+            timestamp_ns=self._timestamps[k],
             color=self._resizer.color(color),
             depth=self._resizer.depth(clean_depth(raw, self.depth_scale)),
             intrinsics=self.intrinsics,
             gt_pose=None if pose is None else pose.copy(),
-            extras={"color_file": self._color_files[i].name},
+            extras=extras,
         )
+
+    def __iter__(self) -> Iterator[Frame]:
+        """Frames in order; with ``skip_missing`` an unreadable frame is skipped and recorded."""
+        for k in list(self._keep):
+            try:
+                frame = self._load_listed(k)
+            except SourceError as error:
+                if not self.skip_missing:
+                    raise
+                self._skip(k, f"unreadable: {error}")
+                print(f"note: {self.path}: skipped frame {k} ({error})", file=sys.stderr)
+                continue
+            yield frame
 
     def describe(self) -> dict[str, object]:
         """JSON-able summary of the sequence."""
@@ -512,11 +650,17 @@ class TumRgbdSequence(_IndexedSequence):
             "height": self.intrinsics.height,
             "depth_scale": self.depth_scale,
             "max_difference_s": self.max_difference,
+            "order": self.order,
+            "pairing": self.pairing,
+            "restamped": self.restamped,
+            "notes": self.notes,
             "intrinsics_source": self.intrinsics_source,
             "native_intrinsics": intrinsics_dict(self.native_intrinsics),
             "intrinsics": intrinsics_dict(self.intrinsics),
             "groundtruth": None if self._gt_file is None else self._gt_file.name,
-            "frames_with_gt_pose": sum(p is not None for p in self._poses),
+            "frames_with_gt_pose": sum(self._poses[k] is not None for k in self._keep),
+            "skipped": len(self.skipped),
+            "skipped_frames": self.skipped[:100],
         }
 
 
@@ -540,6 +684,8 @@ class IclNuimSequence(TumRgbdSequence):
         max_difference: float = TUM_MAX_DIFFERENCE_S,
         gt_max_difference: float = TUM_MAX_DIFFERENCE_S,
         interpolate_gt: bool = False,
+        order: TumOrder = "time",
+        skip_missing: bool = False,
     ) -> None:
         super().__init__(
             path,
@@ -550,6 +696,8 @@ class IclNuimSequence(TumRgbdSequence):
             max_difference=max_difference,
             gt_max_difference=gt_max_difference,
             interpolate_gt=interpolate_gt,
+            order=order,
+            skip_missing=skip_missing,
         )
 
     def _default_intrinsics(self, camera: TumCamera) -> tuple[Intrinsics, str]:
@@ -608,11 +756,13 @@ class SevenScenesSequence(_IndexedSequence):
         *,
         intrinsics: Intrinsics | None = None,
         depth_scale: float = SEVEN_SCENES_DEPTH_SCALE,
+        skip_missing: bool = False,
     ) -> None:
         self.path = _require_folder(path, self.kind)
         if depth_scale <= 0:
             raise SourceError("depth_scale must be > 0")
         self.depth_scale = float(depth_scale)
+        self.skipped: list[dict[str, object]] = []
         color: dict[int, Path] = {}
         depth: dict[int, Path] = {}
         for entry in self.path.iterdir():
@@ -626,13 +776,23 @@ class SevenScenesSequence(_IndexedSequence):
         self._numbers = sorted(set(color) | set(depth))
         if not self._numbers:
             raise SourceError(f"{self.path}: empty sequence (no frame-XXXXXX.color/depth files)")
-        for number in self._numbers:
+        for number in list(self._numbers):
+            problem = ""
             if number not in color:
+                problem = f"missing file frame-{number:06d}.color.jpg (or .png)"
+            elif number not in depth:
+                problem = f"missing file frame-{number:06d}.depth.png"
+            if not problem:
+                continue
+            if not skip_missing:
                 raise SourceError(
-                    f"{self.path}: missing file frame-{number:06d}.color.jpg (or .png)"
+                    f"{self.path}: {problem} (pass 7scenes:PATH,skip_missing=true to record the "
+                    "other frames)"
                 )
-            if number not in depth:
-                raise SourceError(f"{self.path}: missing file frame-{number:06d}.depth.png")
+            self._numbers.remove(number)
+            self.skipped.append({"what": "frame", "file": f"frame-{number:06d}", "reason": problem})
+        if not self._numbers:
+            raise SourceError(f"{self.path}: empty sequence (every frame skipped)")
         self._color = [color[n] for n in self._numbers]
         self._depth = [depth[n] for n in self._numbers]
         self._pose = self._optional_files("pose.txt")
@@ -707,4 +867,6 @@ class SevenScenesSequence(_IndexedSequence):
             "has_poses": self._pose is not None,
             "has_class_labels": self._class is not None,
             "has_instance_labels": self._instance is not None,
+            "skipped": len(self.skipped),
+            "skipped_frames": self.skipped[:100],
         }

@@ -126,7 +126,8 @@ def _open(
 
 
 def announce_skipped(spec: str, source: Any) -> None:
-    """Say on stderr, in one line, which input frames a source leaves out and why.
+    """Say on stderr, in one line, which input frames a source leaves out and why (and, one
+    line each, the ``source.notes`` on choices it made that a user should know about).
 
     Sources list them in ``source.skipped`` (dicts with ``what``, ``reason`` and ``stamp_ns`` or
     ``file``); ``describe()`` (so the recording's manifest) carries the same list.
@@ -134,6 +135,8 @@ def announce_skipped(spec: str, source: Any) -> None:
     import sys
     from collections import Counter
 
+    for note in getattr(source, "notes", None) or []:
+        print(f"note: {spec}: {note}", file=sys.stderr)
     skipped = getattr(source, "skipped", None) or []
     if not skipped:
         return
