@@ -1,0 +1,100 @@
+"""Domain randomisation (inseg_log.training.augment) and calibration (training.calibration)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.special import softmax
+
+from inseg_log.classes import TRAINED_CLASSES
+from inseg_log.training.augment import (
+    IGNORE,
+    DomainRandomConfig,
+    TextureBank,
+    randomize,
+    randomize_depth,
+)
+from inseg_log.training.calibration import (
+    apply_temperature,
+    calibration_report,
+    expected_calibration_error,
+    fit_temperature,
+)
+
+OBJECTS = TRAINED_CLASSES.index("objects")
+
+
+def _frame(h: int = 60, w: int = 80) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Two instances: wall (left, target 8) and floor (right, target 3)."""
+    color = np.zeros((h, w, 3), np.uint8)
+    color[:, : w // 2] = (200, 180, 160)
+    color[:, w // 2 :] = (90, 60, 40)
+    targets = np.full((h, w), 8, np.uint8)
+    targets[:, w // 2 :] = 3
+    instance = np.ones((h, w), np.uint16)
+    instance[:, w // 2 :] = 2
+    return color, targets, instance
+
+
+def test_randomize_is_deterministic_and_keeps_labels() -> None:
+    color, targets, instance = _frame()
+    config = DomainRandomConfig(scale=(1.0, 1.0), hflip=False)
+    outs = [randomize(color, targets, instance, np.random.default_rng(s), config) for s in (3, 3)]
+    np.testing.assert_array_equal(outs[0][0], outs[1][0])
+    np.testing.assert_array_equal(outs[0][1], outs[1][1])
+    changed = False
+    for seed in range(12):
+        image, labels = randomize(color, targets, instance, np.random.default_rng(seed), config)
+        assert image.dtype == np.uint8 and image.shape == color.shape
+        # Labels change only to clutter (objects, on the floor = support) or border (ignore).
+        differs = labels != targets
+        assert set(np.unique(labels[differs]).tolist()) <= {OBJECTS, IGNORE}
+        assert not (labels[:, : 40 - 13] == OBJECTS).any()  # blobs centred on the floor (<= 12 px)
+        changed |= bool(np.abs(image.astype(int) - color).mean() > 5)
+    assert changed
+
+
+def test_randomize_crop_flip_and_bank() -> None:
+    color, targets, instance = _frame()
+    bank = TextureBank([np.random.default_rng(0).integers(0, 255, (50, 70, 3), dtype=np.uint8)])
+    image, labels = randomize(color, targets, instance, np.random.default_rng(1),
+                              DomainRandomConfig(), crop=(40, 30), bank=bank)  # fmt: skip
+    assert image.shape == (30, 40, 3) and labels.shape == (30, 40)
+    assert set(np.unique(labels).tolist()) <= {3, 8, OBJECTS, IGNORE}
+    with pytest.raises(ValueError):
+        randomize(color, targets[:10], instance, np.random.default_rng(0))
+
+
+def test_randomize_depth_adds_holes_and_keeps_scale() -> None:
+    depth = np.full((60, 80), 2.0, np.float32)
+    depth[:, 40:] = 3.0
+    depth[0, 0] = 0.0
+    out = randomize_depth(depth, np.random.default_rng(0))
+    assert out[0, 0] == 0.0
+    assert (out[:, 39:41] == 0).all()  # the depth edge is a hole
+    valid = out > 0
+    assert np.abs(out[valid] - depth[valid]).max() < 0.2
+
+
+def test_fit_temperature_recovers_the_generating_temperature() -> None:
+    rng = np.random.default_rng(0)
+    z = rng.normal(0.0, 3.0, (20000, 9))
+    true_t = 2.5
+    p = softmax(z / true_t, axis=1)
+    labels = (p.cumsum(1) > rng.random((len(z), 1))).argmax(1)  # sampled from softmax(z / T)
+    assert fit_temperature(z, labels) == pytest.approx(true_t, rel=0.05)
+    calibrated = calibration_report(z, labels, true_t)
+    assert calibrated["ece"] < 0.02
+    assert calibration_report(z, labels, 1.0)["ece"] > calibrated["ece"]
+    assert calibrated["entropy_wrong"] > calibrated["entropy_correct"]
+
+
+def test_ece_and_apply_temperature_match_direct_computations() -> None:
+    # Two bins: confidence 0.95 all right (gap 0.05), 0.55 half right (gap 0.05).
+    conf = np.array([0.95, 0.95, 0.55, 0.55])
+    assert expected_calibration_error(conf, np.array([1, 1, 1, 0], bool)) == pytest.approx(0.05)
+    z = np.random.default_rng(1).normal(0, 2, (9, 4, 5))
+    np.testing.assert_allclose(
+        apply_temperature(softmax(z, axis=0).astype(np.float32), 1.7),
+        softmax(z / 1.7, axis=0), atol=1e-5,
+    )  # fmt: skip
