@@ -167,25 +167,28 @@ def register_depth(
     v, u = np.nonzero(depth_m > 0)
     z = depth_m[v, u].astype(np.float64)
     rot, trans = target_from_depth[:3, :3], target_from_depth[:3, 3]
+    u, v = u.astype(np.float64), v.astype(np.float64)
 
-    def corner(offset: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        x = (u + offset - depth_k.cx) / depth_k.fx * z
-        y = (v + offset - depth_k.cy) / depth_k.fy * z
-        pts = np.stack([x, y, z], axis=1) @ rot.T + trans
-        zc = pts[:, 2]
+    r, t = rot, trans
+
+    def moved(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """R (a z, b z, z) + t for normalised coordinates (a, b): (N,) each, no matmul."""
+        return (
+            z * (r[0, 0] * a + r[0, 1] * b + r[0, 2]) + t[0],
+            z * (r[1, 0] * a + r[1, 1] * b + r[1, 2]) + t[1],
+            z * (r[2, 0] * a + r[2, 1] * b + r[2, 2]) + t[2],
+        )
+
+    def corner(offset: float) -> tuple[np.ndarray, np.ndarray]:
+        px, py, pz = moved((u + offset - depth_k.cx) / depth_k.fx,
+                           (v + offset - depth_k.cy) / depth_k.fy)  # fmt: skip
         with np.errstate(divide="ignore", invalid="ignore"):
-            px = target_k.fx * pts[:, 0] / zc + target_k.cx
-            py = target_k.fy * pts[:, 1] / zc + target_k.cy
-        return px, py, zc
+            return target_k.fx * px / pz + target_k.cx, target_k.fy * py / pz + target_k.cy
 
-    x0, y0, _ = corner(-0.5)
-    x1, y1, _ = corner(0.5)
+    x0, y0 = corner(-0.5)
+    x1, y1 = corner(0.5)
     # Depth of the pixel centre in the target camera (Z' of the centre point).
-    zc = (
-        np.stack([(u - depth_k.cx) / depth_k.fx * z, (v - depth_k.cy) / depth_k.fy * z, z], 1)
-        @ rot[2]
-        + trans[2]
-    )
+    zc = moved((u - depth_k.cx) / depth_k.fx, (v - depth_k.cy) / depth_k.fy)[2]
     ok = (zc > 0) & np.isfinite(x0) & np.isfinite(x1) & np.isfinite(y0) & np.isfinite(y1)
     # Target pixel centres c with lo <= c < hi (half-open, so neighbouring boxes never share).
     lo_x = np.ceil(np.minimum(x0, x1)[ok]).astype(np.int64)
@@ -195,18 +198,29 @@ def register_depth(
     zc = zc[ok]
     inside = (hi_x >= 0) & (lo_x < out_w) & (hi_y >= 0) & (lo_y < out_h)
     lo_x, hi_x, lo_y, hi_y, zc = lo_x[inside], hi_x[inside], lo_y[inside], hi_y[inside], zc[inside]
-    out = np.full(out_h * out_w, np.inf)
+    # z-buffer without a per-pixel loop: one int64 key per (target pixel, depth) candidate,
+    # target index in the high 32 bits and the float32 depth's bits (which sort like the
+    # positive floats they are) in the low ones; after one sort the first key of each target
+    # pixel holds its minimum depth, exactly.
+    keys = []
     if zc.size:
+        z_bits = zc.astype(np.float32).view(np.uint32).astype(np.int64)
         span_x = int(np.clip((hi_x - lo_x).max(), -1, out_w)) + 1
         span_y = int(np.clip((hi_y - lo_y).max(), -1, out_h)) + 1
         for dy in range(span_y):  # footprint offsets (a few), vectorised over all pixels
             ty = lo_y + dy
+            row_ok = (ty <= hi_y) & (ty >= 0) & (ty < out_h)
             for dx in range(span_x):
                 tx = lo_x + dx
-                hit = (tx <= hi_x) & (ty <= hi_y) & (tx >= 0) & (ty >= 0)
-                hit &= (tx < out_w) & (ty < out_h)
-                np.minimum.at(out, ty[hit] * out_w + tx[hit], zc[hit])
-    out[~np.isfinite(out)] = 0.0
+                hit = row_ok & (tx <= hi_x) & (tx >= 0) & (tx < out_w)
+                keys.append(((ty[hit] * out_w + tx[hit]) << 32) | z_bits[hit])
+    out = np.zeros(out_h * out_w, np.float32)
+    if keys:
+        key = np.sort(np.concatenate(keys))
+        target = key >> 32
+        first = np.ones(key.size, dtype=bool)
+        first[1:] = target[1:] != target[:-1]
+        out[target[first]] = (key[first] & 0xFFFFFFFF).astype(np.uint32).view(np.float32)
     return out.reshape(out_h, out_w).astype(np.float32)
 
 
