@@ -17,7 +17,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "source",
         help="synthetic[:seed=N,frames=F] | tum:PATH | icl:PATH | "
-        "7scenes:PATH | mcap:PATH | realsense",
+        "7scenes:PATH | mcap:PATH | bag:PATH | realsense",
     )
     parser.add_argument("-o", "--output", type=Path, required=True, help="output .mcap")
     parser.add_argument("--frames", type=int, help="record only the first N frames")
