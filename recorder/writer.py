@@ -17,11 +17,11 @@ from typing import Any, BinaryIO
 
 from mcap.well_known import MessageEncoding
 from mcap.writer import CompressionType
-from mcap.writer import Writer as McapWriter
 from mcap_protobuf.schema import register_schema
 
 from inseg_log.errors import OutputError, OutputExistsError, SameFileError, os_error_line
 from inseg_log.manifest import FRAME_INDEX_METADATA
+from inseg_log.mcap_chunks import GroupedWriter, RawChunk
 from inseg_log.stage import Channel
 
 PROFILE = "inseg-log"
@@ -111,7 +111,8 @@ class RecordingWriter:
         self._good_offset = 0  # end of the last record known to be written completely
         #: Set once a write failed: the file's tail is unknown, nothing more may be written.
         self.broken: OSError | None = None
-        self._mcap = McapWriter(
+        # one open chunk per stage's channels, so a replay copies untouched chunks as bytes
+        self._mcap = GroupedWriter(
             self._file,
             chunk_size=chunk_size,
             compression=_COMPRESSION[compression],
@@ -169,6 +170,21 @@ class RecordingWriter:
             self._frames.setdefault(frame, stamp_ns)
         self.bytes_payload += len(data)
         self.messages += 1
+
+    def channel_id(self, topic: str) -> int | None:
+        """The MCAP channel id of a registered topic."""
+        return self._channel_ids.get(topic)
+
+    def copy_chunk(self, chunk: RawChunk, frames: dict[int, int]) -> None:
+        """Copy a chunk of another recording as bytes (replay; its channel ids must be this
+        file's, see inseg_log.mcap_chunks); ``frames``: frame -> stamp of its INDEX_TOPIC
+        messages."""
+        with self._guard():
+            self._mcap.copy_chunk(chunk)
+        for frame, stamp in frames.items():
+            self._frames.setdefault(frame, stamp)
+        self.bytes_payload += chunk.index.uncompressed_size
+        self.messages += chunk.message_count
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         with self._guard():

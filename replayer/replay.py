@@ -16,11 +16,14 @@ from __future__ import annotations
 
 import hashlib
 import os
+import struct
 import time
 from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from mcap.exceptions import McapError
 
 from inseg_log.arrays import unpack_array
 from inseg_log.camera import SOURCE_TOPICS
@@ -36,6 +39,7 @@ from inseg_log.manifest import (
     host_info,
     package_versions,
 )
+from inseg_log.mcap_chunks import ChunkFile
 from inseg_log.pipeline import (
     PIPELINE_FRAME,
     Pipeline,
@@ -45,10 +49,12 @@ from inseg_log.pipeline import (
     stage_names,
     timing_topic,
 )
-from inseg_log.recorder.writer import RecordingWriter, check_output
+from inseg_log.recorder.writer import INDEX_TOPIC, RecordingWriter, check_output
 from inseg_log.registry import known_classes
 from inseg_log.replayer.reader import RecordedMessage, Recording
 from inseg_log.stage import Channel, FrameContext, Record, RunContext, Stage
+
+_MCAP_ERRORS = (McapError, struct.error, EOFError, KeyError, IndexError)
 
 # -- frame ranges -----------------------------------------------------------------------------
 
@@ -271,6 +277,8 @@ class ReplaySummary:
     wall_s: float = 0.0
     rolled_s: float = 0.0
     bytes: int = 0
+    chunks_copied: int = 0  # copied as bytes
+    chunks_unpacked: int = 0  # decompressed to copy some of their messages
 
     @property
     def ms_per_frame(self) -> float:
@@ -308,6 +316,29 @@ def _copy_channels(rec: Recording, topics: Iterable[str]) -> list[Channel]:
             raise RecordingError(f"{rec.path}: cannot copy {topic}: unknown message type {name}")
         channels.append(Channel(topic, classes[name]))
     return channels
+
+
+def _output_channels(
+    rec: Recording, copied: Sequence[str], produced: Sequence[Channel]
+) -> list[Channel]:
+    """The output's channels: the input's in its channel-id order (copied ones with their
+    recorded type, produced ones with the pipeline's), then produced channels the input lacks.
+
+    Keeping the input's order gives the copied channels the input's MCAP channel ids, which is
+    what lets whole chunks be copied as bytes (``inseg_log.mcap_chunks``)."""
+    by_topic = {c.topic: c for c in produced}
+    copied_channels = {c.topic: c for c in _copy_channels(rec, copied)}
+    classes = known_classes()
+    out: list[Channel] = []
+    for topic, info in rec.channels.items():
+        if topic in by_topic:
+            out.append(by_topic[topic])
+        elif topic in copied_channels:
+            out.append(copied_channels[topic])
+        elif info.schema_name in classes:  # an empty channel of the input: kept, still empty
+            out.append(Channel(topic, classes[info.schema_name]))
+    seen = {c.topic for c in out}
+    return out + [c for c in produced if c.topic not in seen]
 
 
 def _stage_infos(
@@ -482,9 +513,9 @@ class Replayer:
         pipeline = Pipeline(self.table, self.config, run=self.run_context, only=self.plan.stages)
         writer: RecordingWriter | None = None
         try:
-            channels = _copy_channels(self.rec, self.plan.copied)
             copied = set(self.plan.copied)
-            channels += [c for c in pipeline_channels(pipeline) if c.topic not in copied]
+            produced = [c for c in pipeline_channels(pipeline) if c.topic not in copied]
+            channels = _output_channels(self.rec, self.plan.copied, produced)
             rec_cfg = self.config.recorder
             writer = RecordingWriter(
                 self.output,
@@ -497,6 +528,7 @@ class Replayer:
                 MANIFEST_METADATA, {"json": self._manifest(pipeline).model_dump_json()}
             )
             self._roll_forward(pipeline, summary)
+            self._copy(writer, summary)
             self._replay_frames(pipeline, writer, summary)
             pipeline.close()
             writer.add_metadata(
@@ -520,23 +552,85 @@ class Replayer:
         summary.bytes = self.output.stat().st_size
         return summary
 
+    def _copy(self, writer: RecordingWriter, summary: ReplaySummary) -> None:
+        """Copy every channel the replay does not produce, chunk by chunk, without decoding.
+
+        A chunk whose channels are all copied and whose messages all lie in the written frames
+        is copied as bytes (recordings written with grouped chunks, ``inseg_log.mcap_chunks``);
+        a chunk mixing copied and produced channels is decompressed and its copied messages are
+        written as they are; a chunk of produced channels only is not read."""
+        stamps = dict(self.rec.frame_index)
+        written = set(self.written)
+        times = [stamps[f] for f in self.written if f in stamps]
+        lo, hi = (min(times), max(times)) if times else (0, -1)
+        copied = set(self.plan.copied)
+        try:
+            source = ChunkFile(self.input)
+        except (ValueError, OSError, *_MCAP_ERRORS) as exc:
+            raise RecordingError(f"{self.input}: cannot read its chunks ({exc})") from None
+        with source:
+            topic_of = {cid: t for t, cid in source.channel_ids.items()}
+            same_id = {
+                cid for cid, t in topic_of.items() if t in copied and writer.channel_id(t) == cid
+            }
+            wanted = {cid for cid, t in topic_of.items() if t in copied}
+            index_id = source.channel_ids.get(INDEX_TOPIC)
+            try:
+                for index in source.chunks:
+                    ids = set(index.message_index_offsets)
+                    if ids and not ids & wanted:
+                        continue  # only channels this replay produces
+                    inside = lo <= index.message_start_time and index.message_end_time <= hi
+                    if (
+                        source.grouped
+                        and ids
+                        and ids <= same_id
+                        and inside
+                        and source.copyable(index)
+                    ):
+                        frames = (
+                            {
+                                f: s
+                                for f, s in stamps.items()
+                                if f in written
+                                and index.message_start_time <= s <= index.message_end_time
+                            }
+                            if index_id in ids
+                            else {}
+                        )
+                        writer.copy_chunk(source.raw(index), frames)
+                        summary.chunks_copied += 1
+                        continue
+                    summary.chunks_unpacked += 1
+                    for message in source.messages(index):
+                        topic = topic_of.get(message.channel_id)
+                        if topic in copied and message.sequence in written:
+                            writer.write_bytes(
+                                topic, message.sequence, message.log_time, message.data
+                            )
+            except (ValueError, *_MCAP_ERRORS) as exc:
+                raise RecordingError(
+                    f"{self.input}: corrupt data ({type(exc).__name__}: {exc})"
+                ) from None
+
     def _replay_frames(
         self, pipeline: Pipeline, writer: RecordingWriter, summary: ReplaySummary
     ) -> None:
+        """Run the replayed stages on the replayed frames, fed (decoded) from the recording."""
         recorded = [c.topic for c in pipeline.recorded_channels()]
-        replayed = set(self.replayed)
+        stamps = dict(self.rec.frame_index)
         fed = self.plan.fed
-        topics = list(dict.fromkeys([*self.plan.copied, *fed]))
-        copied = set(self.plan.copied)
-        seen: set[int] = set()
-        for frame, stamp, group in self.rec.iter_frames(topics, frames=self.written):
-            seen.add(frame)
-            for topic, msg in group.items():
-                if topic in copied:
-                    writer.write_bytes(topic, frame, stamp, msg.data)
-            summary.frames_written += 1
-            if frame not in replayed:
-                continue
+        groups = self.rec.iter_frames(fed, frames=self.replayed) if fed else iter(())
+        pending = next(groups, None)
+        summary.frames_written = len(self.written)
+        lost = [f for f in self.replayed if f not in stamps]
+        if lost:
+            raise RecordingError(f"frame {lost[0]}: no recorded messages to replay it from")
+        for frame in self.replayed:
+            while pending is not None and pending[0] < frame:
+                pending = next(groups, None)
+            group = pending[2] if pending is not None and pending[0] == frame else {}
+            stamp = stamps[frame]
             ctx = FrameContext(frame, stamp)
             inputs = {t: group[t].message for t in fed if t in group}
             result = pipeline.process(ctx, inputs)
@@ -551,9 +645,6 @@ class Replayer:
                     writer.write(topic, frame, stamp, message)
             writer.end_frame()
             summary.frames_replayed += 1
-        lost = [f for f in self.replayed if f not in seen]
-        if lost:
-            raise RecordingError(f"frame {lost[0]}: no recorded messages to replay it from")
 
 
 def replay(

@@ -1,0 +1,290 @@
+"""MCAP chunk layout for fast replays: one open chunk per channel group, and verbatim chunk copy.
+
+A recording is written by ``GroupedWriter`` (an ``mcap`` Writer): every *group* of channels has
+its own open chunk (``group_of_topic``: one group per channel), and Schema and Channel records go
+to the data section outside chunks, so a chunk holds messages only. A replay then copies every chunk
+whose channels it does not produce as bytes (``ChunkFile.raw`` + ``GroupedWriter.copy_chunk``):
+no decompression, no protobuf decoding, no recompression. Chunks of channels it produces are not
+read at all; only the chunks holding the replayed stages' inputs are decompressed and decoded.
+
+Chunks of one file may overlap in time (one per group); MCAP readers that order by log time
+(``mcap.reader.SeekingReader``, Foxglove) merge them. The layout is announced by the metadata
+record ``inseg_log.chunk_layout`` so that a replay copies chunks verbatim only from files known
+to hold no Schema or Channel records inside chunks (an older file is copied message by message,
+still without decoding).
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from io import BytesIO
+from pathlib import Path
+from typing import IO, Any
+
+from mcap._chunk_builder import ChunkBuilder
+from mcap.data_stream import ReadDataStream
+from mcap.reader import SeekingReader, make_reader
+from mcap.records import Chunk, ChunkIndex, Message
+from mcap.stream_reader import breakup_chunk
+from mcap.writer import Writer as McapWriter
+
+#: Metadata record naming the layout (key ``layout``); its presence means "no Schema or Channel
+#: records inside chunks, one group of channels (one channel) per chunk".
+LAYOUT_METADATA = "inseg_log.chunk_layout"
+LAYOUT = "one-channel-per-chunk/1"
+
+_MESSAGE_INDEX_OPCODE = 0x07
+#: Private attributes of ``mcap.writer.Writer`` this module drives (checked at construction).
+_PRIVATE = (
+    "_Writer__chunk_builder",
+    "_Writer__finalize_chunk",
+    "_Writer__flush",
+    "_Writer__stream",
+    "_Writer__statistics",
+    "_Writer__chunk_indices",
+    "_Writer__enable_data_crcs",
+)
+
+
+def group_of_topic(topic: str) -> str:
+    """The chunk group of a topic: the topic itself (one open chunk per channel), so a replay
+    reads only the chunks of the channels its stages read and copies all others whole, whatever
+    the stage table's topic names."""
+    return topic
+
+
+def grouping_supported() -> bool:
+    """Whether the installed ``mcap`` writer has the internals ``GroupedWriter`` drives."""
+    probe = McapWriter(BytesIO())
+    return all(hasattr(probe, name) for name in _PRIVATE)
+
+
+@dataclass(frozen=True)
+class RawChunk:
+    """One chunk of a file as bytes: its Chunk record and the MessageIndex records after it.
+
+    Attributes:
+        index: the chunk's ChunkIndex in its file.
+        record: the Chunk record (opcode, length, body).
+        message_indexes: the MessageIndex records that follow it (empty when not contiguous).
+        counts: messages per channel id.
+    """
+
+    index: ChunkIndex
+    record: bytes
+    message_indexes: bytes
+    counts: dict[int, int]
+
+    @property
+    def message_count(self) -> int:
+        return sum(self.counts.values())
+
+
+def _message_counts(data: bytes) -> dict[int, int]:
+    """Messages per channel of a run of MessageIndex records."""
+    counts: dict[int, int] = {}
+    pos = 0
+    while pos < len(data):
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        if opcode != _MESSAGE_INDEX_OPCODE:
+            raise ValueError(f"expected a MessageIndex record, found opcode {opcode:#x}")
+        channel, records = struct.unpack_from("<HI", data, pos + 9)
+        counts[channel] = counts.get(channel, 0) + records // 16
+        pos += 9 + length
+    return counts
+
+
+class GroupedWriter(McapWriter):
+    """An ``mcap`` Writer with one open chunk per channel group (see the module docstring).
+
+    Args:
+        output: the stream written (as for ``mcap.writer.Writer``).
+        group_of: topic -> group name (default ``group_of_topic``).
+        **kwargs: ``mcap.writer.Writer`` options (chunking stays on; no data-section CRC).
+    """
+
+    def __init__(
+        self, output: IO[bytes], group_of: Callable[[str], str] = group_of_topic, **kwargs: Any
+    ) -> None:
+        kwargs["use_chunking"] = True
+        kwargs["enable_data_crcs"] = False
+        super().__init__(output, **kwargs)
+        missing = [name for name in _PRIVATE if not hasattr(self, name)]
+        if missing:  # pragma: no cover - another mcap version
+            raise RuntimeError(f"mcap writer internals changed: no {', '.join(missing)}")
+        self._group_of = group_of
+        self._idle: ChunkBuilder = self._Writer__chunk_builder  # stays empty
+        self._builders: dict[str, ChunkBuilder] = {}
+        self._group_of_channel: dict[int, str] = {}
+
+    def start(self, profile: str = "", library: str = "") -> None:
+        super().start(profile=profile, library=library)
+        self.add_metadata(LAYOUT_METADATA, {"layout": LAYOUT})
+
+    # -- schemas and channels: in the data section, outside chunks ---------------------------
+    def _unchunked(self, register: Callable[[], int]) -> int:
+        self._Writer__chunk_builder = None
+        try:
+            return register()
+        finally:
+            self._Writer__chunk_builder = self._idle
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        return self._unchunked(
+            lambda: super(GroupedWriter, self).register_schema(name, encoding, data)
+        )
+
+    def register_channel(
+        self, topic: str, message_encoding: str, schema_id: int, metadata: Any = None
+    ) -> int:
+        channel_id = self._unchunked(
+            lambda: super(GroupedWriter, self).register_channel(
+                topic, message_encoding, schema_id, metadata or {}
+            )
+        )
+        self._group_of_channel[channel_id] = self._group_of(topic)
+        return channel_id
+
+    # -- messages: into their group's chunk -------------------------------------------------
+    def add_message(
+        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
+    ) -> None:
+        group = self._group_of_channel.get(channel_id, "")
+        builder = self._builders.get(group)
+        if builder is None:
+            builder = self._builders[group] = ChunkBuilder()
+        self._Writer__chunk_builder = builder
+        try:
+            super().add_message(
+                channel_id=channel_id,
+                log_time=log_time,
+                data=data,
+                publish_time=publish_time,
+                sequence=sequence,
+            )
+        finally:
+            self._Writer__chunk_builder = self._idle
+
+    def _finalize_all(self) -> None:
+        for builder in self._builders.values():
+            self._Writer__chunk_builder = builder
+            try:
+                self._Writer__finalize_chunk()
+            finally:
+                self._Writer__chunk_builder = self._idle
+
+    def flush(self) -> None:
+        self._finalize_all()
+        super().flush()
+
+    def finish(self) -> None:
+        self._finalize_all()
+        super().finish()
+
+    # -- verbatim copy ----------------------------------------------------------------------
+    def copy_chunk(self, chunk: RawChunk) -> None:
+        """Append ``chunk`` (from a file whose channel ids equal this file's) unchanged, with
+        its message indexes, and account for it in the chunk index and statistics."""
+        self._Writer__flush()
+        stream = self._Writer__stream
+        start = stream.tell()
+        stream.write(chunk.record)
+        stream.write(chunk.message_indexes)
+        old = chunk.index
+        shift = start - old.chunk_start_offset
+        self._Writer__chunk_indices.append(
+            ChunkIndex(
+                message_start_time=old.message_start_time,
+                message_end_time=old.message_end_time,
+                chunk_start_offset=start,
+                chunk_length=old.chunk_length,
+                message_index_offsets=(
+                    {c: o + shift for c, o in old.message_index_offsets.items()}
+                    if chunk.message_indexes
+                    else {}
+                ),
+                message_index_length=len(chunk.message_indexes),
+                compression=old.compression,
+                compressed_size=old.compressed_size,
+                uncompressed_size=old.uncompressed_size,
+            )
+        )
+        stats = self._Writer__statistics
+        if stats.message_count == 0:
+            stats.message_start_time = old.message_start_time
+        else:
+            stats.message_start_time = min(stats.message_start_time, old.message_start_time)
+        stats.message_end_time = max(stats.message_end_time, old.message_end_time)
+        for channel, count in chunk.counts.items():
+            stats.channel_message_counts[channel] += count
+        stats.message_count += chunk.message_count
+        stats.chunk_count += 1
+
+
+class ChunkFile:
+    """The chunks of a finished MCAP file, in file order, read as bytes or as raw messages."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._stream = open(self.path, "rb")  # noqa: SIM115 - closed in close()
+        try:
+            reader = make_reader(self._stream)
+            if not isinstance(reader, SeekingReader):  # pragma: no cover - files seek
+                raise ValueError(f"{path}: cannot seek")
+            summary = reader.get_summary()
+            if summary is None:
+                raise ValueError(f"{path}: no summary section")
+            self.chunks: list[ChunkIndex] = sorted(
+                summary.chunk_indexes, key=lambda c: c.chunk_start_offset
+            )
+            self.channel_ids: dict[str, int] = {
+                ch.topic: cid for cid, ch in summary.channels.items()
+            }
+            self.grouped = any(
+                m.name == LAYOUT_METADATA and m.metadata.get("layout") == LAYOUT
+                for m in reader.iter_metadata()
+            )
+        except BaseException:
+            self._stream.close()
+            raise
+
+    def close(self) -> None:
+        self._stream.close()
+
+    def __enter__(self) -> ChunkFile:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @staticmethod
+    def copyable(index: ChunkIndex) -> bool:
+        """Whether the chunk's message indexes follow it contiguously (so both copy as bytes)."""
+        offsets = index.message_index_offsets
+        end = index.chunk_start_offset + index.chunk_length
+        return bool(offsets) and min(offsets.values()) == end
+
+    def raw(self, index: ChunkIndex) -> RawChunk:
+        """The chunk and its message indexes as bytes (no decompression)."""
+        self._stream.seek(index.chunk_start_offset)
+        record = self._stream.read(index.chunk_length)
+        offsets = index.message_index_offsets
+        end = index.chunk_start_offset + index.chunk_length
+        indexes = b""
+        if offsets and min(offsets.values()) == end:
+            indexes = self._stream.read(index.message_index_length)
+        counts = _message_counts(indexes) if indexes else {}
+        if len(record) != index.chunk_length:
+            raise ValueError(f"{self.path}: truncated chunk at {index.chunk_start_offset}")
+        return RawChunk(index=index, record=record, message_indexes=indexes, counts=counts)
+
+    def messages(self, index: ChunkIndex) -> Iterator[Message]:
+        """The chunk's Message records (decompressed, payloads not decoded), in file order."""
+        self._stream.seek(index.chunk_start_offset + 9)  # opcode and record length
+        body = self._stream.read(index.chunk_length - 9)
+        chunk = Chunk.read(ReadDataStream(BytesIO(body)))
+        for record in breakup_chunk(chunk):
+            if isinstance(record, Message):
+                yield record
