@@ -22,6 +22,7 @@ COMMANDS = (
     "replay",
     "diff",
     "view",
+    "layout",
     "export",
     "train",
     "eval",
