@@ -131,9 +131,9 @@ class SlamConfig(BaseModel):
         "ICP (min eigenvalue of J^T J / n): a view sliding along a wall waits for a better one.",
     )
     reloc_verify_translation: float = Field(
-        0.025, gt=0, description="After a relocalisation, frames are tracked but not fused until "
-        "one tracks with less motion than this (m) and `reloc_verify_rotation_deg`: the ICP has "
-        "settled, the pose is verified.",
+        0.02, gt=0, description="After a relocalisation, frames are tracked but not fused until "
+        "one's ICP moves the motion-model prediction by less than this (m) and "
+        "`reloc_verify_rotation_deg`, with a well-constrained ICP: the pose is verified.",
     )
     reloc_verify_rotation_deg: float = Field(3.0, gt=0, description="See above (degrees).")
 
@@ -189,6 +189,9 @@ class SlamResult:
     keyframes: int = 0
 
 
+_STATES = ("tracking", "lost", "relocalised", "ground_truth")
+
+
 def _rotation_angle_deg(rot: np.ndarray) -> float:
     c = np.clip((np.trace(rot) - 1.0) / 2.0, -1.0, 1.0)
     return float(np.degrees(np.arccos(c)))
@@ -225,7 +228,10 @@ class DenseSlam:
         )  # fmt: skip
         self._state = "tracking"  # tracking | lost | relocalised
         self._fails = 0  # rejected frames in a row
-        self._last_min_eig = 0.0  # of the last tracking ICP (not part of the state: per frame)
+        # Of the last tracking ICP (per frame, not state): min eigenvalue, and how far (m, deg)
+        # the ICP moved the motion model's prediction.
+        self._last_min_eig = 0.0
+        self._last_correction = (0.0, 0.0)
 
     # -- label store interface used by the 3D segmentation map -------------------------------
     def read_labels(self, element_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -297,15 +303,14 @@ class DenseSlam:
         else:
             pose, ok, reason, fitness, rmse = self._track(vertex, normal, valid, n_valid, k)
             if ok and self._state == "relocalised":
-                assert self._pose is not None
-                jump_t, jump_r = pose_distance(self._pose, pose)
+                jump_t, jump_r = self._last_correction
                 if (
                     jump_t > cfg.reloc_verify_translation
                     or jump_r > cfg.reloc_verify_rotation_deg
                     or self._last_min_eig < cfg.reloc_min_hessian_eig
                 ):
                     ok, relocalised = False, True  # still settling: track on, do not fuse yet
-                    reason = f"relocalised, verifying (moved {jump_t:.3f} m, {jump_r:.1f} deg)"
+                    reason = f"relocalised, verifying (ICP moved {jump_t:.3f} m, {jump_r:.1f} deg)"
         if ok and n_valid < cfg.min_valid_pixels:
             ok, reason = False, f"too few valid depth pixels ({n_valid})"
         self._frames += 1
@@ -320,14 +325,15 @@ class DenseSlam:
             self._fails += 1
             lost = self._state in ("lost", "relocalised") or self._fails >= cfg.lost_after
             state = "lost" if (cfg.relocalisation and lost and self._fused > 0) else "tracking"
-        self._state = state
+        prev_state, self._state = self._state, state
         if ok:
             self._fuse_and_render(depth, pose, k, w, h)
             if state == "tracking" and self.keyframes.wants(self._pose):
                 self.keyframes.add(frame_code(color, depth), self._pose, self._frames - 1)
         elif relocalised:
+            if prev_state == "lost":  # found from a keyframe: no motion model yet
+                self._velocity = np.eye(4)
             self._pose = np.array(pose, np.float64)
-            self._velocity = np.eye(4)
             self._blocks = self._view_blocks(depth, k, self._pose)
             self._model = self._render(w, h, k)
         elif self._model is None:
@@ -380,6 +386,7 @@ class DenseSlam:
         )  # fmt: skip
         fitness = n_in / max(n_src, 1)
         self._last_min_eig = min_eig
+        self._last_correction = pose_distance(init, rel)
         jump_t = float(np.linalg.norm(rel[:3, 3]))
         jump_r = _rotation_angle_deg(rel[:3, :3])
         reason = ""
@@ -507,6 +514,9 @@ class DenseSlam:
         out["blocks"] = self._blocks.copy()
         out["k"] = np.array(self._k, np.float64)
         out["size"] = np.array(self._size, np.int64)
+        out["state"] = np.array(_STATES.index(self._state), np.int8)
+        out["fails"] = np.array(self._fails, np.int64)
+        out.update({f"keyframes/{k}": v for k, v in self.keyframes.snapshot().items()})
         out["has_model"] = np.array(self._model is not None)
         if self._model is not None:
             out["model/depth"] = self._model.depth.copy()
@@ -529,6 +539,9 @@ class DenseSlam:
         self._blocks = np.array(state["blocks"], np.int32).reshape(-1, 3)
         self._k = np.array(state["k"], np.float64)
         self._size = (int(state["size"][0]), int(state["size"][1]))
+        self._state = _STATES[int(state["state"])]
+        self._fails = int(state["fails"])
+        self.keyframes.restore({k[10:]: v for k, v in state.items() if k.startswith("keyframes/")})
         self._model = None
         if bool(state["has_model"]):
             depth = np.array(state["model/depth"], np.float32)

@@ -60,6 +60,10 @@ class SlamStage(Stage):
                 inlier_rmse=_finite(result.inlier_rmse),
                 map_size=result.map_size,
                 pose_source=self.config.pose_source,
+                state=result.state,
+                keyframe=result.keyframe,
+                keyframes=result.keyframes,
+                keyframe_store_bytes=self.slam.keyframes.nbytes,
             ),
         }
 

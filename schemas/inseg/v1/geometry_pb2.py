@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from . import common_pb2 as inseg_dot_v1_dot_common__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x17inseg/v1/geometry.proto\x12\x08inseg.v1\x1a\x15inseg/v1/common.proto\"\xa8\x01\n\nSlamStatus\x12 \n\x06header\x18\x01 \x01(\x0b\x32\x10.inseg.v1.Header\x12\x13\n\x0btracking_ok\x18\x02 \x01(\x08\x12\x16\n\x0e\x66\x61ilure_reason\x18\x03 \x01(\t\x12\x0f\n\x07\x66itness\x18\x04 \x01(\x01\x12\x13\n\x0binlier_rmse\x18\x05 \x01(\x01\x12\x10\n\x08map_size\x18\x06 \x01(\x04\x12\x13\n\x0bpose_source\x18\x07 \x01(\t\"\x9f\x01\n\x0bSurfaceMaps\x12 \n\x06header\x18\x01 \x01(\x0b\x32\x10.inseg.v1.Header\x12%\n\nvertex_map\x18\x02 \x01(\x0b\x32\x11.inseg.v1.NdArray\x12%\n\nnormal_map\x18\x03 \x01(\x0b\x32\x11.inseg.v1.NdArray\x12 \n\x05valid\x18\x04 \x01(\x0b\x32\x11.inseg.v1.NdArray\"\x83\x02\n\x0bSuperpixels\x12 \n\x06header\x18\x01 \x01(\x0b\x32\x10.inseg.v1.Header\x12\r\n\x05\x63ount\x18\x02 \x01(\r\x12#\n\x08mean_lab\x18\x03 \x01(\x0b\x32\x11.inseg.v1.NdArray\x12&\n\x0bmean_vertex\x18\x04 \x01(\x0b\x32\x11.inseg.v1.NdArray\x12&\n\x0bmean_normal\x18\x05 \x01(\x0b\x32\x11.inseg.v1.NdArray\x12&\n\x0bpixel_count\x18\x06 \x01(\x0b\x32\x11.inseg.v1.NdArray\x12&\n\x0bvalid_count\x18\x07 \x01(\x0b\x32\x11.inseg.v1.NdArray\"q\n\x0cSegmentMerge\x12 \n\x06header\x18\x01 \x01(\x0b\x32\x10.inseg.v1.Header\x12\r\n\x05\x63ount\x18\x02 \x01(\r\x12\x30\n\x15superpixel_to_segment\x18\x03 \x01(\x0b\x32\x11.inseg.v1.NdArray\"0\n\nLabelMerge\x12\x10\n\x08\x61\x62sorbed\x18\x01 \x01(\r\x12\x10\n\x08survivor\x18\x02 \x01(\r\"\xe6\x01\n\rSegmentLabels\x12 \n\x06header\x18\x01 \x01(\x0b\x32\x10.inseg.v1.Header\x12!\n\x06labels\x18\x02 \x01(\x0b\x32\x11.inseg.v1.NdArray\x12)\n\x0e\x65lement_counts\x18\x03 \x01(\x0b\x32\x11.inseg.v1.NdArray\x12+\n\x10segment_to_label\x18\x04 \x01(\x0b\x32\x11.inseg.v1.NdArray\x12$\n\x06merges\x18\x05 \x03(\x0b\x32\x14.inseg.v1.LabelMerge\x12\x12\n\nn_elements\x18\x06 \x01(\x04\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x17inseg/v1/geometry.proto\x12\x08inseg.v1\x1a\x15inseg/v1/common.proto\"\xfa\x01\n\nSlamStatus\x12 \n\x06header\x18\x01 \x01(\x0b\x32\x10.inseg.v1.Header\x12\x13\n\x0btracking_ok\x18\x02 \x01(\x08\x12\x16\n\x0e\x66\x61ilure_reason\x18\x03 \x01(\t\x12\x0f\n\x07\x66itness\x18\x04 \x01(\x01\x12\x13\n\x0binlier_rmse\x18\x05 \x01(\x01\x12\x10\n\x08map_size\x18\x06 \x01(\x04\x12\x13\n\x0bpose_source\x18\x07 \x01(\t\x12\r\n\x05state\x18\x08 \x01(\t\x12\x10\n\x08keyframe\x18\t \x01(\x03\x12\x11\n\tkeyframes\x18\n \x01(\x04\x12\x1c\n\x14keyframe_store_bytes\x18\x0b \x01(\x04\"\x9f\x01\n\x0bSurfaceMaps\x12 \n\x06header\x18\x01 \x01(\x0b\x32\x10.inseg.v1.Header\x12%\n\nvertex_map\x18\x02 \x01(\x0b\x32\x11.inseg.v1.NdArray\x12%\n\nnormal_map\x18\x03 \x01(\x0b\x32\x11.inseg.v1.NdArray\x12 \n\x05valid\x18\x04 \x01(\x0b\x32\x11.inseg.v1.NdArray\"\x83\x02\n\x0bSuperpixels\x12 \n\x06header\x18\x01 \x01(\x0b\x32\x10.inseg.v1.Header\x12\r\n\x05\x63ount\x18\x02 \x01(\r\x12#\n\x08mean_lab\x18\x03 \x01(\x0b\x32\x11.inseg.v1.NdArray\x12&\n\x0bmean_vertex\x18\x04 \x01(\x0b\x32\x11.inseg.v1.NdArray\x12&\n\x0bmean_normal\x18\x05 \x01(\x0b\x32\x11.inseg.v1.NdArray\x12&\n\x0bpixel_count\x18\x06 \x01(\x0b\x32\x11.inseg.v1.NdArray\x12&\n\x0bvalid_count\x18\x07 \x01(\x0b\x32\x11.inseg.v1.NdArray\"q\n\x0cSegmentMerge\x12 \n\x06header\x18\x01 \x01(\x0b\x32\x10.inseg.v1.Header\x12\r\n\x05\x63ount\x18\x02 \x01(\r\x12\x30\n\x15superpixel_to_segment\x18\x03 \x01(\x0b\x32\x11.inseg.v1.NdArray\"0\n\nLabelMerge\x12\x10\n\x08\x61\x62sorbed\x18\x01 \x01(\r\x12\x10\n\x08survivor\x18\x02 \x01(\r\"\xe6\x01\n\rSegmentLabels\x12 \n\x06header\x18\x01 \x01(\x0b\x32\x10.inseg.v1.Header\x12!\n\x06labels\x18\x02 \x01(\x0b\x32\x11.inseg.v1.NdArray\x12)\n\x0e\x65lement_counts\x18\x03 \x01(\x0b\x32\x11.inseg.v1.NdArray\x12+\n\x10segment_to_label\x18\x04 \x01(\x0b\x32\x11.inseg.v1.NdArray\x12$\n\x06merges\x18\x05 \x03(\x0b\x32\x14.inseg.v1.LabelMerge\x12\x12\n\nn_elements\x18\x06 \x01(\x04\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -33,15 +33,15 @@ _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'inseg.v1.geometry_pb2', _gl
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_SLAMSTATUS']._serialized_start=61
-  _globals['_SLAMSTATUS']._serialized_end=229
-  _globals['_SURFACEMAPS']._serialized_start=232
-  _globals['_SURFACEMAPS']._serialized_end=391
-  _globals['_SUPERPIXELS']._serialized_start=394
-  _globals['_SUPERPIXELS']._serialized_end=653
-  _globals['_SEGMENTMERGE']._serialized_start=655
-  _globals['_SEGMENTMERGE']._serialized_end=768
-  _globals['_LABELMERGE']._serialized_start=770
-  _globals['_LABELMERGE']._serialized_end=818
-  _globals['_SEGMENTLABELS']._serialized_start=821
-  _globals['_SEGMENTLABELS']._serialized_end=1051
+  _globals['_SLAMSTATUS']._serialized_end=311
+  _globals['_SURFACEMAPS']._serialized_start=314
+  _globals['_SURFACEMAPS']._serialized_end=473
+  _globals['_SUPERPIXELS']._serialized_start=476
+  _globals['_SUPERPIXELS']._serialized_end=735
+  _globals['_SEGMENTMERGE']._serialized_start=737
+  _globals['_SEGMENTMERGE']._serialized_end=850
+  _globals['_LABELMERGE']._serialized_start=852
+  _globals['_LABELMERGE']._serialized_end=900
+  _globals['_SEGMENTLABELS']._serialized_start=903
+  _globals['_SEGMENTLABELS']._serialized_end=1133
 # @@protoc_insertion_point(module_scope)

@@ -8,7 +8,7 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class SlamStatus(_message.Message):
-    __slots__ = ("header", "tracking_ok", "failure_reason", "fitness", "inlier_rmse", "map_size", "pose_source")
+    __slots__ = ("header", "tracking_ok", "failure_reason", "fitness", "inlier_rmse", "map_size", "pose_source", "state", "keyframe", "keyframes", "keyframe_store_bytes")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     TRACKING_OK_FIELD_NUMBER: _ClassVar[int]
     FAILURE_REASON_FIELD_NUMBER: _ClassVar[int]
@@ -16,6 +16,10 @@ class SlamStatus(_message.Message):
     INLIER_RMSE_FIELD_NUMBER: _ClassVar[int]
     MAP_SIZE_FIELD_NUMBER: _ClassVar[int]
     POSE_SOURCE_FIELD_NUMBER: _ClassVar[int]
+    STATE_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAME_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAMES_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAME_STORE_BYTES_FIELD_NUMBER: _ClassVar[int]
     header: _common_pb2.Header
     tracking_ok: bool
     failure_reason: str
@@ -23,7 +27,11 @@ class SlamStatus(_message.Message):
     inlier_rmse: float
     map_size: int
     pose_source: str
-    def __init__(self, header: _Optional[_Union[_common_pb2.Header, _Mapping]] = ..., tracking_ok: _Optional[bool] = ..., failure_reason: _Optional[str] = ..., fitness: _Optional[float] = ..., inlier_rmse: _Optional[float] = ..., map_size: _Optional[int] = ..., pose_source: _Optional[str] = ...) -> None: ...
+    state: str
+    keyframe: int
+    keyframes: int
+    keyframe_store_bytes: int
+    def __init__(self, header: _Optional[_Union[_common_pb2.Header, _Mapping]] = ..., tracking_ok: _Optional[bool] = ..., failure_reason: _Optional[str] = ..., fitness: _Optional[float] = ..., inlier_rmse: _Optional[float] = ..., map_size: _Optional[int] = ..., pose_source: _Optional[str] = ..., state: _Optional[str] = ..., keyframe: _Optional[int] = ..., keyframes: _Optional[int] = ..., keyframe_store_bytes: _Optional[int] = ...) -> None: ...
 
 class SurfaceMaps(_message.Message):
     __slots__ = ("header", "vertex_map", "normal_map", "valid")

@@ -1,0 +1,147 @@
+"""Tracking loss and relocalisation against the keyframe store, checked against ground truth.
+
+A camera orbits the furniture of the ray-cast box room, the depth goes black for 15 frames
+while the camera jumps back (~1 m, ~48 deg) to a place it saw before; tracking must resume
+from a stored keyframe within 10 frames, fuse nothing with a wrong pose, and track within 2 cm.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from slam_scene import ROOM, SMALL, look_pose, make_scene, render
+
+from inseg_log.algorithms.slam import DenseSlam, SlamConfig
+from inseg_log.algorithms.slam_keyframes import (
+    CODE_H,
+    CODE_W,
+    KeyframeStore,
+    code_dissimilarity,
+    frame_code,
+    pose_distance,
+)
+from inseg_log.algorithms.trajectory_metrics import ate_rmse
+
+CFG = SlamConfig(voxel_size=0.02, block_count=4000, render_stride=1)
+BLACKOUT = 15
+BEFORE, RESUME_AT, AFTER = 48, 8, 20  # frames before the blackout, where it resumes, how many
+
+
+def orbit(i: int, n: int = BEFORE) -> np.ndarray:
+    """Pose i of an arc (radius 1.2 m, 1 rad over n frames) around the furniture."""
+    target = np.array([0.0, 0.5, 1.5])
+    theta = -0.5 + i / (n - 1)
+    eye = target + 1.2 * np.array([np.sin(theta), -0.3, -np.cos(theta)])
+    return look_pose(eye, target)
+
+
+@pytest.fixture(scope="module")
+def blackout_run():
+    """(gt poses, results, index of the first frame after the blackout) of one run."""
+    scene = make_scene(ROOM)
+    frames = []
+    for i in range(BEFORE):
+        frames.append((*render(scene, orbit(i))[:2], orbit(i)))
+    c, d, _ = frames[-1]
+    for _ in range(BLACKOUT):  # camera covered: zero depth, it moves meanwhile
+        frames.append((c, np.zeros_like(d), None))
+    for i in range(RESUME_AT, RESUME_AT + AFTER):
+        frames.append((*render(scene, orbit(i))[:2], orbit(i)))
+    gt = [orbit(i) for i in range(BEFORE)] + [None] * BLACKOUT
+    gt += [orbit(i) for i in range(RESUME_AT, RESUME_AT + AFTER)]
+    return frames, gt
+
+
+def run(config: SlamConfig, frames):
+    slam = DenseSlam(config)
+    out = [slam.step(c, d, SMALL, p if n == 0 else None) for n, (c, d, p) in enumerate(frames)]
+    return slam, out
+
+
+def test_jump_is_large():
+    t, r = pose_distance(orbit(BEFORE - 1), orbit(RESUME_AT))
+    assert t >= 0.5 and r >= 30
+
+
+def test_relocalises_after_blackout_and_jump(blackout_run):
+    frames, gt = blackout_run
+    slam, results = run(CFG, frames)
+    first_after = BEFORE + BLACKOUT
+    before, dark, after = (
+        results[:BEFORE], results[BEFORE:first_after], results[first_after:]
+    )  # fmt: skip
+    assert all(r.tracking_ok for r in before[1:])
+    assert {r.state for r in dark[CFG.lost_after :]} == {"lost"}
+    assert len({r.map_size for r in dark}) == 1  # nothing fused, map kept
+    # Tracking resumes (fused, state tracking) within 10 frames after the blackout ...
+    resumed = next(i for i, r in enumerate(after) if r.tracking_ok)
+    assert resumed < 10
+    reloc = [r for r in after[:resumed] if r.state == "relocalised"]
+    assert reloc and reloc[0].keyframe >= 0  # ... from a stored keyframe
+    assert all(r.state == "tracking" and r.tracking_ok for r in after[resumed:])
+    # ... and the frames from the relocalisation on are within 2 cm of ground truth.
+    first = next(i for i, r in enumerate(after) if r.state == "relocalised")
+    est = np.array([r.pose for r in after[first:]])
+    ref = np.array(gt[first_after + first :])
+    assert ate_rmse(est, ref, align=False) <= 0.02
+    # No frame is fused with a wrong pose.
+    for r, g in zip(results, gt, strict=True):
+        if r.tracking_ok:
+            t, rot = pose_distance(r.pose, g)
+            assert t < 0.03 and rot < 2.0
+    assert 1 < len(slam.keyframes) <= CFG.max_keyframes
+
+
+def test_without_relocalisation_tracking_does_not_come_back(blackout_run):
+    frames, gt = blackout_run
+    _, results = run(CFG.model_copy(update={"relocalisation": False}), frames)
+    after = results[BEFORE + BLACKOUT :]
+    errors = [pose_distance(r.pose, g)[0] for r, g in zip(after, gt[-AFTER:], strict=True)]
+    assert min(errors) > 0.1  # the old pose is kept: the relocalisation did the work above
+    assert all(r.state == "tracking" for r in results)
+
+
+def test_snapshot_while_lost_restores_bit_for_bit(blackout_run):
+    frames, _ = blackout_run
+    cut = BEFORE + 5  # lost, keyframes stored
+    full = DenseSlam(CFG)
+    for n, (c, d, p) in enumerate(frames[:cut]):
+        full.step(c, d, SMALL, p if n == 0 else None)
+    state = full.snapshot()
+    assert all(isinstance(v, np.ndarray) for v in state.values())
+    assert state["keyframes/codes"].dtype == np.int8
+    resumed = DenseSlam(CFG)
+    resumed.restore(state)
+    rest = frames[cut:]
+    for (c, d, _), in zip(rest[:14], strict=False):
+        a, b = full.step(c, d, SMALL), resumed.step(c, d, SMALL)
+        np.testing.assert_array_equal(a.pose, b.pose)
+        assert (a.state, a.keyframe, a.tracking_ok) == (b.state, b.keyframe, b.tracking_ok)
+    sa, sb = full.snapshot(), resumed.snapshot()
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        np.testing.assert_array_equal(sa[k], sb[k], err_msg=k)
+
+
+def test_keyframe_store_is_compact_and_bounded(blackout_run):
+    frames, _ = blackout_run
+    slam, _ = run(CFG.model_copy(update={"max_keyframes": 3}), frames[:BEFORE])
+    assert len(slam.keyframes) == 3
+    per_frame = frames[0][1].nbytes + frames[0][0].nbytes
+    assert slam.keyframes.nbytes == 3 * (2 * CODE_W * CODE_H + 16 * 8 + 8)
+    assert slam.keyframes.nbytes < per_frame / 10  # codes, not frames
+
+
+def test_code_lookup_finds_the_same_view():
+    scene = make_scene(ROOM)
+    store = KeyframeStore(10, 0.1, 10.0)
+    for i in range(0, BEFORE, 8):
+        c, d, _ = render(scene, orbit(i))
+        store.add(frame_code(c, d), orbit(i), i)
+    c, d, _ = render(scene, orbit(17))
+    ids, dist = store.nearest(frame_code(c, d), 2)
+    assert set(store.frames[ids]) == {16, 24}  # the two nearest views along the arc
+    assert dist[0] < dist[1] or store.frames[ids[0]] == 16
+    assert code_dissimilarity(frame_code(c, d), frame_code(c, d)[None])[0] == 0.0
+    empty = frame_code(c, np.zeros_like(d))
+    assert np.isinf(code_dissimilarity(empty, empty[None])[0])
