@@ -749,10 +749,14 @@ class BagSource:
                         }
                     )
         if not kept:
+            nearest = ""
+            if a.size and b.size:
+                gap = np.abs(a[:, None] - b[None, :]).min() if a.size * b.size < 10**7 else None
+                nearest = "" if gap is None else f"; the closest pair is {gap * 1e-9:.4g} s apart"
             raise SourceError(
                 f"{self.path}: empty sequence: {len(color)} messages on {self.color.topic} and "
-                f"{len(depth)} on {self.depth.topic}, none paired by header stamp {within} "
-                "(pass max_difference=SECONDS)"
+                f"{len(depth)} on {self.depth.topic}, none paired by header stamp {within}"
+                f"{nearest} (pass max_difference=SECONDS)"
             )
         self._color_refs = [color[i] for i, _ in kept]
         self._depth_refs = [depth[j] for _, j in kept]
