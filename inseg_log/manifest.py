@@ -77,6 +77,8 @@ class RunManifest(BaseModel):
     git_revision: str | None
     seed: int
     checkpoint_sha256: str | None = None
+    #: The U-Net's inference runtime, e.g. "onnxruntime 1.32.0 CPUExecutionProvider".
+    unet_runtime: str | None = None
     source: dict[str, Any]
     host: HostInfo
     stages: list[StageInfo]

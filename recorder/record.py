@@ -93,6 +93,7 @@ def build_manifest(
         git_revision=git_revision(),
         seed=config.seed,
         checkpoint_sha256=run.extras.get("checkpoint_sha256"),
+        unet_runtime=run.extras.get("unet_runtime"),
         source=source.describe(),
         host=host_info(),
         stages=[

@@ -425,6 +425,9 @@ class Replayer:
             checkpoint_sha256=self.run_context.extras.get(
                 "checkpoint_sha256", self.source_manifest.checkpoint_sha256
             ),
+            unet_runtime=self.run_context.extras.get(
+                "unet_runtime", self.source_manifest.unet_runtime
+            ),
             source=self.source_manifest.source,
             host=host_info(),
             stages=_stage_infos(self.source_manifest, pipeline, self.table),

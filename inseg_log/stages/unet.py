@@ -38,7 +38,13 @@ class UNetStageConfig(StrictModel):
     device: Literal["auto", "cpu", "cuda"] = Field(
         "auto", description="'auto' uses CUDA when available; the CPU otherwise"
     )
-    threads: int = Field(1, ge=1, description="torch CPU threads (fixed for determinism)")
+    threads: int = Field(1, ge=1, description="CPU threads of the runtime (fixed for determinism)")
+    runtime: Literal["auto", "onnxruntime", "torch"] = Field(
+        "auto",
+        description="inference runtime: 'auto' = torch on CUDA when present, else ONNX Runtime "
+        "on the CPU (exported from the checkpoint, cached), else torch; the recording's manifest "
+        "names the one used (unet_runtime)",
+    )
     full_resolution_features: bool = Field(
         False,
         description="upsample the 64-d map to the frame size (default: keep it at the "
@@ -90,13 +96,20 @@ class UNetStage(Stage):
         super().__init__(config, run)
         import torch
 
-        from inseg_log.algorithms.unet import SegmentationNetwork
+        from inseg_log.algorithms.unet_runtime import load_runtime, runtime_description
 
         torch.set_num_threads(config.threads)
         path = checkpoint_path(config)
-        self.network = SegmentationNetwork.from_checkpoint(path, device=config.device)
+        try:
+            self.network = load_runtime(path, config.runtime, config.device, config.threads)
+        except RuntimeError as exc:
+            raise ConfigError(str(exc).splitlines()[0]) from None
+        camera = getattr(getattr(run, "config", None), "camera", None)
+        if camera is not None:  # export the ONNX graph of the processing size before frame 0
+            self.network.prepare(camera.height, camera.width, config.full_resolution_features)
         run.extras["checkpoint_sha256"] = self.network.checkpoint_sha256
         run.extras["device"] = str(self.network.device)
+        run.extras["unet_runtime"] = runtime_description(self.network)
 
     def step(self, frame: FrameContext, inputs: Mapping[str, Any]) -> dict[str, Any]:
         probs, features = self.network.predict(

@@ -1,0 +1,287 @@
+"""Inference runtimes for the U-Net: ONNX Runtime on the CPU (default), torch as the fallback.
+
+torch stays the training framework and the reference: ``OnnxUNetRuntime`` runs the same network
+exported from the shipped ``.pt`` checkpoint, so any checkpoint works without a separate
+``.onnx`` file. The export happens on first use of a frame size and is cached in the user cache
+directory (``$INSEG_LOG_CACHE``, else ``$XDG_CACHE_HOME/inseg-log``, else ``~/.cache/inseg-log``,
+subfolder ``onnx/``), keyed by the checkpoint's SHA-256, the frame size, the feature resolution,
+the torch version and ``EXPORT_VERSION``; a new checkpoint gets a new export, a read-only cache
+exports into memory. The softmax is applied by torch to the runtime's logits, exactly as in the
+torch path, so the two runtimes differ only by the network's float rounding (tested:
+``TOLERANCE``).
+
+``load_runtime`` chooses: with ``runtime="auto"``, CUDA (torch) when a CUDA device is present
+and ``device`` allows it, else ONNX Runtime on the CPU, else torch on the CPU (when ONNX Runtime
+or the exporter is missing; the reason is kept in ``UNetRuntime.note``). The runtime's ``name``
+goes into the recording's manifest (``RunManifest.unet_runtime``).
+
+Determinism: both runtimes run on the calling thread with a fixed thread count; ONNX Runtime
+runs its graph sequentially without spinning threads, so a frame gives the same bits every run
+on the same machine.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import warnings
+from pathlib import Path
+from typing import Any, Literal, Protocol
+
+import numpy as np
+import torch
+
+from inseg_log.algorithms.unet import SegmentationNetwork, UNet, file_sha256, load_checkpoint
+
+RuntimeName = Literal["auto", "onnxruntime", "torch"]
+DeviceName = Literal["auto", "cpu", "cuda"]
+#: Bump when the exported graph changes (invalidates cached exports).
+EXPORT_VERSION = 1
+OPSET = 17
+#: Largest differences between the ONNX Runtime and torch outputs on the shipped checkpoint
+#: (absolute on the probabilities; on the features relative to their largest magnitude).
+TOLERANCE = {"probs_abs": 1e-4, "features_rel": 1e-4}
+
+
+class UNetRuntime(Protocol):
+    """What the U-Net stage needs of a runtime."""
+
+    name: str  # e.g. "onnxruntime 1.32.0 CPUExecutionProvider" or "torch 2.13.0 cpu"
+    device: str  # "cpu" or "cuda[:N]"
+    checkpoint_sha256: str
+    note: str  # why a fallback was taken ("" when none)
+
+    def prepare(self, height: int, width: int, full_resolution_features: bool) -> None:
+        """Get ready for frames of this size (ONNX: export or load the graph)."""
+        ...
+
+    def predict(
+        self, color: np.ndarray, full_resolution_features: bool = True
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(probs (n_classes, H, W), features (S, h, w)) float32 of an (H, W, 3) uint8 RGB frame;
+        see ``SegmentationNetwork.predict``."""
+        ...
+
+
+def cache_dir() -> Path:
+    """Where exported ONNX graphs are cached (see the module docstring)."""
+    root = os.environ.get("INSEG_LOG_CACHE")
+    if root:
+        return Path(root) / "onnx"
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    base = Path(xdg) if xdg else Path.home() / ".cache"
+    return base / "inseg-log" / "onnx"
+
+
+class TorchUNetRuntime:
+    """The torch reference path (CPU or CUDA)."""
+
+    def __init__(self, network: SegmentationNetwork, note: str = "") -> None:
+        self.network = network
+        self.device = str(network.device)
+        self.name = f"torch {torch.__version__} {self.device}"
+        self.checkpoint_sha256 = network.checkpoint_sha256
+        self.note = note
+
+    def prepare(self, height: int, width: int, full_resolution_features: bool) -> None:
+        """Nothing to prepare (kept for the runtime interface)."""
+
+    def predict(
+        self, color: np.ndarray, full_resolution_features: bool = True
+    ) -> tuple[np.ndarray, np.ndarray]:
+        return self.network.predict(color, full_resolution_features)
+
+
+class _Export(torch.nn.Module):
+    """The network as exported: RGB (1, 3, H, W) float in [0, 255] -> logits, features."""
+
+    def __init__(self, model: UNet, full_resolution_features: bool) -> None:
+        super().__init__()
+        self.model = model
+        self.full = full_resolution_features
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.model(x, self.full)
+
+
+def export_onnx(model: UNet, height: int, width: int, full_resolution_features: bool) -> bytes:
+    """The ONNX graph (bytes) of ``model`` for one (height, width) frame size.
+
+    Uses torch's TorchScript-based exporter (needs the ``onnx`` package; fast, static shapes),
+    else the ``torch.export``-based one (also needs ``onnxscript``)."""
+    wrapper = _Export(model.eval(), full_resolution_features)
+    example = torch.zeros(1, 3, height, width)
+    errors = []
+    for dynamo in (False, True):
+        buffer = io.BytesIO()
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                torch.onnx.export(
+                    wrapper,
+                    (example,),
+                    buffer,
+                    input_names=["rgb"],
+                    output_names=["logits", "features"],
+                    opset_version=OPSET if not dynamo else max(OPSET, 18),
+                    dynamo=dynamo,
+                    **({"verbose": False} if dynamo else {}),
+                )
+            return buffer.getvalue()
+        except Exception as exc:  # try the other exporter, then report both
+            errors.append(f"{'dynamo' if dynamo else 'torchscript'} exporter: {exc}".split("\n")[0])
+    raise RuntimeError("; ".join(errors))
+
+
+class OnnxUNetRuntime:
+    """The network on ONNX Runtime, exported from the torch checkpoint per frame size.
+
+    Args:
+        model: the loaded torch network (eval mode, CPU, float32).
+        checkpoint_sha256: hex SHA-256 of the checkpoint file (the cache key).
+        threads: intra-op threads (fixed for determinism).
+        providers: ONNX Runtime execution providers, in order of preference.
+        cache: the export cache folder (None: ``cache_dir()``).
+    """
+
+    def __init__(
+        self,
+        model: UNet,
+        checkpoint_sha256: str,
+        threads: int = 1,
+        providers: tuple[str, ...] = ("CPUExecutionProvider",),
+        cache: Path | None = None,
+    ) -> None:
+        import onnxruntime as ort
+
+        self._ort = ort
+        self.model = model.eval()
+        self.checkpoint_sha256 = checkpoint_sha256
+        self.threads = threads
+        self.providers = providers
+        self.cache = cache if cache is not None else cache_dir()
+        self.device = "cuda" if providers[0] == "CUDAExecutionProvider" else "cpu"
+        self.name = f"onnxruntime {ort.__version__} {providers[0]}"
+        self.note = ""
+        self._sessions: dict[tuple[int, int, bool], Any] = {}
+        self.exported: list[Path | None] = []  # what each new session was built from
+
+    def cache_path(self, height: int, width: int, full: bool) -> Path:
+        """The cached export of one frame size."""
+        key = hashlib.sha256(
+            f"{self.checkpoint_sha256}|{height}x{width}|{full}|{EXPORT_VERSION}|"
+            f"{OPSET}|{torch.__version__}".encode()
+        ).hexdigest()[:16]
+        res = "full" if full else "half"
+        return self.cache / f"unet-{self.checkpoint_sha256[:12]}-{height}x{width}-{res}-{key}.onnx"
+
+    def _graph(self, height: int, width: int, full: bool) -> tuple[bytes, Path | None]:
+        path = self.cache_path(height, width, full)
+        try:
+            return path.read_bytes(), path
+        except OSError:
+            pass
+        data = export_onnx(self.model, height, width, full)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+            tmp.write_bytes(data)
+            os.replace(tmp, path)
+        except OSError:
+            return data, None  # a read-only cache: use the export from memory
+        return data, path
+
+    def _session(self, height: int, width: int, full: bool) -> Any:
+        key = (height, width, full)
+        session = self._sessions.get(key)
+        if session is None:
+            ort = self._ort
+            data, path = self._graph(height, width, full)
+            options = ort.SessionOptions()
+            options.intra_op_num_threads = self.threads
+            options.inter_op_num_threads = 1
+            options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+            options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+            options.log_severity_level = 3
+            session = ort.InferenceSession(data, options, providers=list(self.providers))
+            self._sessions[key] = session
+            self.exported.append(path)
+        return session
+
+    def prepare(self, height: int, width: int, full_resolution_features: bool) -> None:
+        """Export (or load from the cache) the graph of one frame size now, not on a frame."""
+        self._session(height, width, full_resolution_features)
+
+    def predict(
+        self, color: np.ndarray, full_resolution_features: bool = True
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if color.ndim != 3 or color.shape[2] != 3 or color.dtype != np.uint8:
+            raise ValueError(
+                f"color must be (H, W, 3) uint8 RGB, got shape {color.shape} dtype {color.dtype}"
+            )
+        height, width = color.shape[:2]
+        session = self._session(height, width, full_resolution_features)
+        x = np.ascontiguousarray(color.transpose(2, 0, 1), dtype=np.float32)[None]
+        logits, features = session.run(None, {"rgb": x})
+        with torch.inference_mode():
+            probs = torch.softmax(torch.from_numpy(logits[0]), dim=0).numpy()
+        return (
+            np.ascontiguousarray(probs, dtype=np.float32),
+            np.ascontiguousarray(features[0], dtype=np.float32),
+        )
+
+
+def _cuda_wanted(device: DeviceName | None) -> bool:
+    if device == "cuda" and not torch.cuda.is_available():
+        warnings.warn("CUDA requested but not available; using the CPU", stacklevel=3)
+    return device != "cpu" and torch.cuda.is_available()
+
+
+def load_runtime(
+    path: Path | str,
+    runtime: RuntimeName = "auto",
+    device: DeviceName | None = "auto",
+    threads: int = 1,
+    cache: Path | None = None,
+) -> UNetRuntime:
+    """The U-Net of checkpoint ``path`` on the chosen runtime (see the module docstring).
+
+    ``runtime="onnxruntime"`` uses the CUDA execution provider when onnxruntime-gpu offers it
+    and ``device`` allows CUDA, the CPU otherwise; it raises RuntimeError when ONNX Runtime or
+    the exporter is missing. ``runtime="torch"`` is the reference path. ``device="cpu"`` never
+    touches CUDA.
+    """
+    path = Path(path)
+    if runtime not in ("auto", "onnxruntime", "torch"):
+        raise ValueError(f"runtime must be 'auto', 'onnxruntime' or 'torch', got {runtime!r}")
+    use_cuda = _cuda_wanted(device)
+    if runtime == "torch" or (runtime == "auto" and use_cuda):
+        return TorchUNetRuntime(SegmentationNetwork.from_checkpoint(path, device=device))
+    try:
+        import onnxruntime as ort
+    except ImportError as exc:
+        if runtime == "onnxruntime":
+            raise RuntimeError(f"unet.runtime=onnxruntime: {exc}") from None
+        network = SegmentationNetwork.from_checkpoint(path, device="cpu")
+        return TorchUNetRuntime(network, note=f"onnxruntime not importable ({exc})")
+    try:
+        import onnx  # noqa: F401 - the exporter needs it
+    except ImportError as exc:
+        if runtime == "onnxruntime":
+            raise RuntimeError(
+                f"unet.runtime=onnxruntime: cannot export the network: {exc}"
+            ) from None
+        network = SegmentationNetwork.from_checkpoint(path, device="cpu")
+        return TorchUNetRuntime(network, note=f"onnx (the exporter) not importable ({exc})")
+    model, _ = load_checkpoint(path)
+    providers: tuple[str, ...] = ("CPUExecutionProvider",)
+    if use_cuda and "CUDAExecutionProvider" in ort.get_available_providers():
+        providers = ("CUDAExecutionProvider", "CPUExecutionProvider")
+    return OnnxUNetRuntime(model, file_sha256(path), threads, providers, cache)
+
+
+def runtime_description(runtime: UNetRuntime) -> str:
+    """The manifest's ``unet_runtime``: the runtime's name and why a fallback was taken."""
+    return runtime.name + (f" (fallback: {runtime.note})" if runtime.note else "")

@@ -1,0 +1,158 @@
+"""U-Net inference runtimes: ONNX Runtime equals the torch reference within TOLERANCE on the
+shipped checkpoint and a random one, is deterministic, caches its export by checkpoint hash,
+falls back to torch when ONNX Runtime is missing, and the recording's manifest names it."""
+
+from __future__ import annotations
+
+import builtins
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from inseg_log.algorithms.unet import UNet, UNetConfig
+from inseg_log.algorithms.unet_runtime import (
+    TOLERANCE,
+    OnnxUNetRuntime,
+    TorchUNetRuntime,
+    load_runtime,
+    runtime_description,
+)
+from inseg_log.stages.unet import BUILTIN_CHECKPOINT
+
+pytest.importorskip("onnxruntime")
+pytest.importorskip("onnx")
+
+
+def _frame(height: int = 120, width: int = 160, seed: int = 0) -> np.ndarray:
+    """A smooth random picture (blobs of colour, like a room), uint8 RGB."""
+    rng = np.random.default_rng(seed)
+    small = rng.integers(0, 256, (height // 8, width // 8, 3)).astype(np.float32)
+    big = np.kron(small, np.ones((8, 8, 1), np.float32))
+    big += rng.normal(0, 6, big.shape)
+    return np.clip(big, 0, 255).astype(np.uint8)
+
+
+def _random_checkpoint(path: Path) -> Path:
+    from inseg_log.training.train import TrainConfig, save_checkpoint
+
+    torch.manual_seed(1)
+    save_checkpoint(
+        path, UNet(UNetConfig()), TrainConfig(train_dirs=(Path("/tmp"),)), {"note": "r"}, []
+    )
+    return path
+
+
+def _compare(onnx, ref, color: np.ndarray, full: bool) -> None:
+    p1, f1 = onnx.predict(color, full)
+    p0, f0 = ref.predict(color, full)
+    assert p1.shape == p0.shape and f1.shape == f0.shape
+    assert p1.dtype == np.float32 and f1.dtype == np.float32
+    assert np.abs(p1 - p0).max() <= TOLERANCE["probs_abs"]
+    scale = max(float(np.abs(f0).max()), 1e-6)
+    assert np.abs(f1 - f0).max() / scale <= TOLERANCE["features_rel"]
+    agree = (p1.argmax(0) == p0.argmax(0)).mean()
+    assert agree >= 0.999
+    np.testing.assert_allclose(p1.sum(0), 1.0, atol=1e-5)
+
+
+@pytest.mark.parametrize("full", [False, True])
+def test_onnxruntime_matches_torch_on_shipped_checkpoint(tmp_path: Path, full: bool) -> None:
+    onnx = load_runtime(BUILTIN_CHECKPOINT, "onnxruntime", "cpu", cache=tmp_path)
+    ref = load_runtime(BUILTIN_CHECKPOINT, "torch", "cpu")
+    assert isinstance(onnx, OnnxUNetRuntime) and isinstance(ref, TorchUNetRuntime)
+    assert onnx.checkpoint_sha256 == ref.checkpoint_sha256
+    _compare(onnx, ref, _frame(), full)
+    # a size that is not a multiple of the network's stride (padding inside the graph)
+    _compare(onnx, ref, _frame(60, 84, seed=2), full)
+
+
+def test_onnxruntime_matches_torch_on_another_checkpoint(tmp_path: Path) -> None:
+    path = _random_checkpoint(tmp_path / "random.pt")
+    onnx = load_runtime(path, "onnxruntime", "cpu", cache=tmp_path / "cache")
+    _compare(onnx, load_runtime(path, "torch", "cpu"), _frame(seed=3), False)
+
+
+def test_onnxruntime_is_deterministic_and_caches_by_checkpoint(tmp_path: Path) -> None:
+    color = _frame(seed=4)
+    first = load_runtime(BUILTIN_CHECKPOINT, "onnxruntime", "cpu", cache=tmp_path)
+    a = first.predict(color, False)
+    assert a[0].tobytes() == first.predict(color, False)[0].tobytes()
+    (exported,) = first.exported
+    assert exported is not None and exported.parent == tmp_path
+    assert first.checkpoint_sha256[:12] in exported.name and "120x160" in exported.name
+    mtime = exported.stat().st_mtime_ns
+    second = load_runtime(BUILTIN_CHECKPOINT, "onnxruntime", "cpu", cache=tmp_path)
+    b = second.predict(color, False)
+    assert exported.stat().st_mtime_ns == mtime  # loaded from the cache, not exported again
+    assert a[0].tobytes() == b[0].tobytes() and a[1].tobytes() == b[1].tobytes()
+    other = load_runtime(_random_checkpoint(tmp_path / "r.pt"), "onnxruntime", cache=tmp_path)
+    other.predict(color, False)
+    assert other.exported[0] != exported  # another checkpoint, another export
+
+
+def test_read_only_cache_exports_into_memory(tmp_path: Path) -> None:
+    blocked = tmp_path / "file"
+    blocked.write_text("not a folder")
+    onnx = load_runtime(BUILTIN_CHECKPOINT, "onnxruntime", "cpu", cache=blocked / "onnx")
+    probs, _ = onnx.predict(_frame(48, 64), False)
+    assert probs.shape[1:] == (48, 64) and onnx.exported == [None]
+
+
+def test_auto_falls_back_to_torch_without_onnxruntime(monkeypatch: pytest.MonkeyPatch) -> None:
+    real_import = builtins.__import__
+
+    def no_ort(name, *args, **kwargs):
+        if name == "onnxruntime":
+            raise ImportError("No module named 'onnxruntime'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_ort)
+    runtime = load_runtime(BUILTIN_CHECKPOINT, "auto", "cpu")
+    assert isinstance(runtime, TorchUNetRuntime)
+    assert "onnxruntime not importable" in runtime.note
+    assert runtime_description(runtime).startswith("torch ")
+    assert "fallback: onnxruntime not importable" in runtime_description(runtime)
+    with pytest.raises(RuntimeError, match="onnxruntime"):
+        load_runtime(BUILTIN_CHECKPOINT, "onnxruntime", "cpu")
+
+
+def test_auto_uses_torch_on_cuda_when_present(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Tested by construction only (no CUDA device here): with CUDA reported present, 'auto'
+    picks the torch path and asks it for CUDA."""
+    asked = {}
+
+    def fake_from_checkpoint(path, device=None):
+        asked["device"] = device
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(
+        "inseg_log.algorithms.unet_runtime.SegmentationNetwork.from_checkpoint",
+        fake_from_checkpoint,
+    )
+    with pytest.raises(RuntimeError, match="stop here"):
+        load_runtime(BUILTIN_CHECKPOINT, "auto", "auto")
+    assert asked["device"] == "auto"
+
+
+def test_recording_manifest_names_the_runtime(tmp_path: Path) -> None:
+    from inseg_log.config import build_config, pipeline_config_model
+    from inseg_log.recorder.record import Recorder
+    from inseg_log.replayer.reader import Recording
+    from inseg_log.stages.unet import UNetStage
+
+    from stages_for_tests import TinySource
+
+    table = (UNetStage,)
+    for runtime, prefix in (("onnxruntime", "onnxruntime "), ("torch", "torch ")):
+        config = build_config(
+            overrides=[f"unet.runtime={runtime}", "unet.device=cpu"],
+            model=pipeline_config_model(table),
+        )
+        out = tmp_path / f"{runtime}.mcap"
+        Recorder(TinySource(2), config, out, stage_classes=table, command="t").run_all()
+        with Recording.open(out) as rec:
+            assert rec.manifest.unet_runtime.startswith(prefix)
+            assert rec.manifest.config["unet"]["runtime"] == runtime
