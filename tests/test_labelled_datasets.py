@@ -77,6 +77,9 @@ def write_nyu_mat(path: Path, colors: np.ndarray, depths: np.ndarray, labels: np
         f["depths"] = depths.transpose(0, 2, 1).astype(np.float32)
         f["labels"] = labels.transpose(0, 2, 1).astype(np.uint16)
         f["instances"] = np.zeros_like(f["labels"])
+        raw = f["depths"][()].copy()
+        raw[:, ::3] = 0  # the sensor's holes
+        f["rawDepths"] = raw
     _finish_matlab_header(path)
 
 
@@ -139,6 +142,10 @@ def test_nyu_split_and_resize(nyu_mat) -> None:
     assert frame.color.shape == (12, 16, 3) and frame.gt_class.shape == (12, 16)
     # nearest-neighbour labels: every output id is an id of the full-size frame
     assert set(np.unique(frame.gt_class)) <= set(np.unique(expected_13(labels[3])))
+    raw = NyuV2Labelled(path, width=32, height=24, depth="raw").frame(1)
+    expected = nyu_mat[2][1].copy()
+    expected[:, ::3] = 0  # rawDepths[:, ::3] is (N, W, H): every third image column
+    np.testing.assert_array_equal(raw.depth, expected)
     train = open_source(f"nyuv2:{path},split=train", width=16, height=12)
     assert [f.extras["nyu_index"] for f in train] == [1, 3]
     assert train.describe()["split"] == "train"

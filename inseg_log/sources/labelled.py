@@ -11,6 +11,7 @@ way for every source. Bad input raises ``SourceError`` with a one-line message.
 Source specs (see ``inseg_log.sources.spec``)::
 
     nyuv2:nyu_depth_v2_labeled.mat[,split=train|test|all][,splits=splits.mat][,classes=894|40|13]
+          [,depth=filled|raw]
     sunrgbd:FOLDER        one SUN RGB-D frame folder, or any folder above several
     scannet:SCENE         one exported ScanNet scene (scene0000_00/ with color/ depth/ ...)
 
@@ -158,8 +159,10 @@ class NyuV2Labelled(_IndexedSequence):
 
     Datasets read (MATLAB stores column-major, so h5py sees the axes reversed):
     ``images`` (N, 3, W, H) uint8 -> colour (H, W, 3); ``depths`` (N, W, H) float metres (NYU's
-    in-filled depth) -> (H, W); ``labels`` (N, W, H) raw class ids (0 unlabelled, 1..894) ->
-    (H, W) mapped 894 -> 40 -> 13 (``classes=40`` or ``13`` when a file already holds those).
+    in-filled depth; ``depth=raw`` reads ``rawDepths``, the sensor's depth with its holes,
+    projected to the colour camera) -> (H, W); ``labels`` (N, W, H) raw class ids (0 unlabelled,
+    1..894) -> (H, W) mapped 894 -> 40 -> 13 (``classes=40`` or ``13`` when a file already holds
+    those).
     ``split=train|test`` keeps the frames of the official ``splits.mat`` (found beside the
     .mat unless ``splits=`` names it). Intrinsics: the NYU colour camera (fx 518.86, fy 519.47,
     cx 325.58, cy 253.74 at 640x480). No poses (single images).
@@ -176,6 +179,7 @@ class NyuV2Labelled(_IndexedSequence):
         split: NyuSplit = "all",
         splits: str | Path | None = None,
         classes: NyuClasses = 894,
+        depth: Literal["filled", "raw"] = "filled",
     ) -> None:
         import h5py  # MATLAB v7.3 files are HDF5
 
@@ -186,25 +190,29 @@ class NyuV2Labelled(_IndexedSequence):
             raise SourceError(f"nyuv2 split must be all, train or test, got {split!r}")
         if classes not in (894, 40, 13):
             raise SourceError(f"nyuv2 classes must be 894, 40 or 13, got {classes!r}")
+        if depth not in ("filled", "raw"):
+            raise SourceError(f"nyuv2 depth must be filled or raw, got {depth!r}")
+        depth_key = "depths" if depth == "filled" else "rawDepths"
         try:
             self._file = h5py.File(self.path, "r")
         except OSError:
             raise SourceError(
                 f"{self.path} is not a MATLAB v7.3 (HDF5) file; NYU's nyu_depth_v2_labeled.mat is"
             ) from None
-        for key in ("images", "depths", "labels"):
+        for key in ("images", depth_key, "labels"):
             if key not in self._file:
                 raise SourceError(
                     f"{self.path}: missing dataset {key!r} (NYU's labelled .mat has images, "
-                    "depths and labels)"
+                    "depths, rawDepths and labels)"
                 )
-        self._images, self._depths = self._file["images"], self._file["depths"]
+        self.depth_key = depth_key
+        self._images, self._depths = self._file["images"], self._file[depth_key]
         self._labels = self._file["labels"]
         if self._images.ndim != 4 or self._images.shape[1] != 3:
             raise SourceError(f"{self.path}: images has shape {self._images.shape}, expected "
                               "(N, 3, W, H)")
         n, _, native_w, native_h = self._images.shape
-        for name, data in (("depths", self._depths), ("labels", self._labels)):
+        for name, data in ((depth_key, self._depths), ("labels", self._labels)):
             if data.shape != (n, native_w, native_h):
                 raise SourceError(f"{self.path}: {name} has shape {data.shape}, expected "
                                   f"{(n, native_w, native_h)} like images")
@@ -254,6 +262,7 @@ class NyuV2Labelled(_IndexedSequence):
             "split": self.split,
             "splits_file": None if self.splits_file is None else str(self.splits_file),
             "label_classes": self.classes,
+            "depth": self.depth_key,
             "class_map": "nyu894 -> nyu40 -> 13" if self.classes == 894 else f"{self.classes}->13",
             "native_intrinsics": intrinsics_dict(self.native_intrinsics),
             "intrinsics": intrinsics_dict(self.intrinsics),

@@ -9,8 +9,8 @@ epoch[, item]) and training draws nothing from torch's RNG, a resumed run ends w
 an uninterrupted run would have had (bit-identical on the CPU).
 
 A resume file is only accepted for the same training: the config must match except for the
-folder paths (synthesized rooms live in a new temporary folder each run), and the data must
-have the same frame counts and synthetic seeds.
+folder paths (synthesized rooms live in a new temporary folder each run) and
+``checkpoint_every``, and the data must have the same frame counts and synthetic seeds.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import torch
 
 RESUME_FORMAT = 1
 #: Config fields that may differ between the interrupted and the resumed run.
-_PATH_FIELDS = ("train_dirs", "val_dirs")
+_PATH_FIELDS = ("train_dirs", "val_dirs", "checkpoint_every")
 
 
 def resume_path(output: Path) -> Path:
