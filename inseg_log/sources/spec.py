@@ -108,8 +108,10 @@ def _open(
         from inseg_log.sources.bag_input import BagSource, sniff_format
         from inseg_log.sources.mcap_input import open_mcap_source
 
-        if Path(path).expanduser().exists() and sniff_format(path) in ("ros1", "ros2"):
-            return BagSource(Path(path), width=width, height=height, **options)  # by content
+        file = Path(path).expanduser()
+        fmt = sniff_format(file) if file.exists() else "mcap"
+        if fmt == "ros1" or (fmt == "ros2" and not (file.is_dir() and any(file.glob("*.mcap")))):
+            return BagSource(file, width=width, height=height, **options)  # by content
         return open_mcap_source(Path(path), width=width, height=height, **options)
     if kind in ("nyuv2", "sunrgbd", "scannet"):
         from inseg_log.sources.labelled import open_labelled
