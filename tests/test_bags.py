@@ -186,8 +186,9 @@ def _tf_message(ts, parent: str, child: str, stamp_ns: int, rot, trans):
 
 
 def write_ros2_bag(path: Path, storage: StoragePlugin, compressed: bool = False) -> Path:
-    """ROS 2 bag with aligned depth (same camera), bgr8 colour or png CompressedImage, 16UC1 mm
-    depth (or compressedDepth png), CameraInfo and TF world <- base (dynamic) <- camera."""
+    """ROS 2 bag with aligned depth (same camera): bgr8 colour and 32FC1 depth in metres, or
+    png CompressedImage and 16UC1 mm compressedDepth png; CameraInfo; TF world <- base
+    (dynamic) <- camera (static)."""
     with Writer2(path, version=9, storage_plugin=storage) as bag:
         color_type = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
         conns = {
@@ -227,7 +228,8 @@ def write_ros2_bag(path: Path, storage: StoragePlugin, compressed: bool = False)
             else:
                 bgr = np.ascontiguousarray(_color(k)[..., ::-1])
                 cmsg = _image(TS2, stamp, bgr, "bgr8", "camera_optical")
-                dmsg = _image(TS2, stamp + 1_000_000, depth_mm, "16UC1", "camera_optical")
+                metres = depth_mm.astype(np.float32) / np.float32(1000)  # 32FC1 metres
+                dmsg = _image(TS2, stamp + 1_000_000, metres, "32FC1", "camera_optical")
             write("c", 6 + 3 * k, cmsg)
             write("d", 7 + 3 * k, dmsg)
     return path
@@ -328,6 +330,8 @@ def test_format_is_chosen_by_content(tmp_path: Path) -> None:
     assert sniff_format(renamed) == "ros1"
     assert len(open_source(f"bag:{renamed}", CW, CH)) == 2
     assert len(open_source(f"mcap:{bag}", CW, CH)) == 2  # not "not a readable MCAP file"
+    db3 = write_ros2_bag(tmp_path / "bag2", StoragePlugin.SQLITE3)
+    assert open_source(f"mcap:{db3}", CW, CH).describe()["kind"] == "bag"
 
 
 def test_bad_bags_give_one_line_errors(tmp_path: Path) -> None:
