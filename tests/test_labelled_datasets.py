@@ -300,9 +300,10 @@ def test_sun_depth_folder_choice_and_errors(tmp_path: Path) -> None:
 
 # --------------------------------------------------------------------------- ScanNet
 
+# the columns of the published scannetv2-labels.combined.tsv
 TSV_HEADER = ("id\traw_category\tcategory\tcount\tnyu40id\teigen13id\tnyuClass\tnyu40class\t"
-              "eigen13class\tModelNetId\tModelNet40\tModelNet40class\twnsynsetid\twnsynsetkey\t"
-              "mpcat40index\tmpcat40\n")
+              "eigen13class\tModelNet40\tModelNet10\tShapeNetCore55\tsynsetoffset\twnsynsetid\t"
+              "wnsynsetkey\tmpcat40\tmpcat40index\n")
 # (ScanNet id, category, nyu40id, expected 13-class name)
 TSV_ROWS = [(1, "wall", 1, "wall"), (2, "chair", 5, "chair"), (3, "floor", 2, "floor"),
             (7, "door", 8, "wall"), (40, "ceiling", 22, "ceiling"), (57, "tv", 25, "tv"),
@@ -334,7 +335,7 @@ def write_scannet_scene(root: Path, frames: int = 3, labels: bool = True) -> Pat
             cv2.imwrite(str(scene / "label-filt" / f"{k}.png"),
                         np.kron(ids, np.ones((10, 10), int)).astype(np.uint16))
     (root / "scannetv2-labels.combined.tsv").write_text(TSV_HEADER + "".join(
-        f"{i}\t{c}\t{c}\t1\t{n}\t0\t{c}\t{c}\t{c}\t0\t0\t0\t0\t0\t0\t{c}\n"
+        f"{i}\t{c}\t{c}\t1\t{n}\t0\t{c}\t{c}\t{c}\t\t\t\t\tn0\t{c}.n.01\t{c}\t0\n"
         for i, c, n, _ in TSV_ROWS))
     return scene
 
