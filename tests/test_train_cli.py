@@ -260,3 +260,15 @@ def test_cli_class_misfit_is_one_line(rooms, tmp_path, capsys) -> None:
     err = capsys.readouterr().err.strip()
     assert "class ids must lie in [0, 13]" in err and "\n" not in err
     assert not (tmp_path / "z.pt").exists()
+
+
+def test_synthetic_data_spec_options() -> None:
+    from inseg_log.commands.train import _synthetic_options
+    from inseg_log.errors import ConfigError
+
+    assert _synthetic_options("synthetic", 24, 40) == (24, 40)
+    assert _synthetic_options("synthetic:rooms=3", 24, 40) == (3, 40)
+    assert _synthetic_options("synthetic:frames=5,rooms=2", 24, 40) == (2, 5)
+    for bad in ("synthetic:rooms=0", "synthetic:seed=3", "synthetic:rooms"):
+        with pytest.raises(ConfigError, match="invalid synthetic data option"):
+            _synthetic_options(bad, 24, 40)
