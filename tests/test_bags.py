@@ -17,6 +17,7 @@ from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
+from test_mcap_input import ros2_bag  # noqa: F401  (the fixture, shared)
 
 from inseg_log.frame import Intrinsics
 from inseg_log.sources.bag_input import BagSource, decode_compressed, register_depth, sniff_format
@@ -410,3 +411,17 @@ def test_real_realsense_bag_records_end_to_end(tmp_path: Path) -> None:
     assert source["kind"] == "bag" and source["registered"] is True
     assert source["depth_scale"] == 1000.0 and source["skipped"] == 1
     assert source["native_intrinsics"]["fx"] == pytest.approx(613.2036743164062)
+
+
+def test_ros2_mcap_reads_the_same_through_both_readers(ros2_bag: Path) -> None:  # noqa: F811
+    """The MCAP reader (``mcap:``, mcap-ros2-support) and the bag reader (``bag:``, rosbags)
+    are independent decoders of the same ROS 2 MCAP: the frames must agree."""
+    via_mcap = open_source(f"mcap:{ros2_bag},max_difference=0.02", 8, 6)
+    via_bag = open_source(f"bag:{ros2_bag},max_difference=0.02", 8, 6)
+    assert via_bag.describe()["kind"] == "bag" and via_mcap.describe()["kind"] == "ros2"
+    assert len(via_bag) == len(via_mcap) == 3
+    for a, b in zip(via_mcap, via_bag, strict=True):
+        assert a.timestamp_ns == b.timestamp_ns and a.intrinsics == b.intrinsics
+        np.testing.assert_array_equal(a.color, b.color)
+        np.testing.assert_array_equal(a.depth, b.depth)
+        np.testing.assert_allclose(a.gt_pose, b.gt_pose, atol=1e-12)
