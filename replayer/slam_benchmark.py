@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from inseg_log.algorithms.slam import DenseSlam, SlamConfig
-from inseg_log.algorithms.trajectory_metrics import ate_rmse
+from inseg_log.algorithms.trajectory_metrics import ate_rmse, rigid_alignment
 from inseg_log.frame import Frame
 
 
@@ -48,6 +48,8 @@ class SystemRun:
             "ate_aligned_m": ate_rmse(est, ref),
             "ate_sim3_aligned_m": ate_rmse(est, ref, with_scale=True),
             "ate_unaligned_m": ate_rmse(est, ref, align=False),
+            # Scale of the similarity alignment: ~1 / depth bias; a depth_scale to try.
+            "sim3_scale": rigid_alignment(est[:, :3, 3], ref[:, :3, 3], with_scale=True)[2],
             "median_wall_ms": float(np.median(self.wall_ms)),
             "median_cpu_ms": float(np.median(self.cpu_ms)),
             "mean_wall_ms": float(np.mean(self.wall_ms)),
@@ -73,7 +75,12 @@ def run_ours(frames: Sequence[Frame], config: SlamConfig) -> SystemRun:
         states[state] = states.get(state, 0) + 1
     return SystemRun(
         np.array(poses), 1e3 * np.array(wall), 1e3 * np.array(cpu), fails,
-        {"states": states, "keyframes": len(getattr(slam, "keyframes", ()) or ())},
+        {
+            "states": states,
+            "keyframes": len(slam.keyframes),
+            "keyframe_store_bytes": slam.keyframes.nbytes,
+            "snapshot_bytes": int(sum(v.nbytes for v in slam.snapshot().values())),
+        },
     )  # fmt: skip
 
 
@@ -85,11 +92,13 @@ def run_open3d(
     trunc_voxels: float = 8.0,
     depth_diff: float = 0.07,
     block_count: int = 40000,
+    depth_scale: float = 1.0,
 ) -> SystemRun:
     """Open3D's tensor dense SLAM (``o3d.t.pipelines.slam``) on CPU over ``frames``.
 
     Defaults (truncation 8 voxels, association distance 0.07 m, 16^3 blocks) are those of
-    Open3D's ``dense_slam.py`` example; voxel size and depth range follow ours.
+    Open3D's ``dense_slam.py`` example; voxel size, depth range and depth scale (applied to
+    the input depth, as ours does) follow ours.
     """
     import open3d as o3d
     import open3d.core as o3c
@@ -106,7 +115,8 @@ def run_open3d(
     poses, wall, cpu, fails = [], [], [], 0
     for i, f in enumerate(frames):
         c0, t0 = time.process_time(), time.perf_counter()
-        depth = np.where((f.depth >= depth_min) & (f.depth <= depth_max), f.depth, 0)
+        depth = f.depth * np.float32(depth_scale) if depth_scale != 1.0 else f.depth
+        depth = np.where((depth >= depth_min) & (depth <= depth_max), depth, 0)
         input_frame.set_data_from_image(
             "depth", o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth, np.float32)))
         )
@@ -151,6 +161,7 @@ def compare(
         "width": int(frames[0].depth.shape[1]),
         "height": int(frames[0].depth.shape[0]),
         "voxel_size_m": config.voxel_size,
+        "depth_scale": config.depth_scale,
     }
     ours = run_ours(frames, config).summary(gt)
     out["ours"] = ours
@@ -158,7 +169,10 @@ def compare(
         ate, ms = 100 * ours["ate_aligned_m"], ours["median_wall_ms"]
         log(f"{name}: ours ATE {ate:.2f} cm, {ms:.1f} ms")
     if open3d:
-        o3 = run_open3d(frames, config.voxel_size, config.depth_min, config.depth_max).summary(gt)
+        o3 = run_open3d(
+            frames, config.voxel_size, config.depth_min, config.depth_max,
+            depth_scale=config.depth_scale,
+        ).summary(gt)  # fmt: skip
         out["open3d"] = o3
         out["ratio_ours_over_open3d"] = {
             "ate_aligned": ours["ate_aligned_m"] / o3["ate_aligned_m"],
