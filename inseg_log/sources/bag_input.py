@@ -180,8 +180,9 @@ def register_depth(
         )
 
     def corner(offset: float) -> tuple[np.ndarray, np.ndarray]:
-        px, py, pz = moved((u + offset - depth_k.cx) / depth_k.fx,
-                           (v + offset - depth_k.cy) / depth_k.fy)  # fmt: skip
+        px, py, pz = moved(
+            (u + offset - depth_k.cx) / depth_k.fx, (v + offset - depth_k.cy) / depth_k.fy
+        )
         with np.errstate(divide="ignore", invalid="ignore"):
             return target_k.fx * px / pz + target_k.cx, target_k.fy * py / pz + target_k.cy
 
