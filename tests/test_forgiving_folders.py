@@ -112,11 +112,19 @@ def test_skip_missing_records_each_frame_and_reason(tmp_path: Path, capsys) -> N
     assert len(note) == 1 and "skipped" in note[0] and "missing file depth/1.png" in note[0]
 
 
-def test_skip_missing_also_skips_a_frame_that_fails_to_decode(tmp_path: Path) -> None:
-    folder = _folder(tmp_path, ["1.0", "2.0", "3.0"])
+def test_skip_missing_truncated_and_damaged_files(tmp_path: Path) -> None:
+    folder = _folder(tmp_path, ["1.0", "2.0", "3.0", "4.0"])
     data = (folder / "depth/1.png").read_bytes()
-    (folder / "depth/1.png").write_bytes(data[: len(data) // 2])  # truncated: valid header
-    assert _reds(TumRgbdSequence(folder, W, H, skip_missing=True)) == [5, 25]
+    (folder / "depth/1.png").write_bytes(data[: len(data) // 2])  # truncated: seen up front
+    data = bytearray((folder / "rgb/2.png").read_bytes())
+    data[40:60] = bytes(20)  # damaged inside, complete file: only decoding finds it
+    (folder / "rgb/2.png").write_bytes(bytes(data))
+    seq = TumRgbdSequence(folder, W, H, skip_missing=True)
+    assert seq.skipped == [
+        {"what": "frame", "file": "rgb/1.png", "reason": "unreadable file (truncated) depth/1.png"}
+    ]
+    assert _reds(seq) == [5, 35]
+    assert seq.skipped[1]["file"] == "rgb/2.png" and "cannot read color" in seq.skipped[1]["reason"]
     with pytest.raises(SourceError, match="cannot read depth image"):
         _reds(TumRgbdSequence(folder, W, H))
 

@@ -202,6 +202,38 @@ def intrinsics_dict(k: Intrinsics) -> dict[str, float]:
     }
 
 
+_PNG_END = b"IEND\xaeB`\x82"  # the last chunk of every complete PNG
+_JPEG_END = b"\xff\xd9"  # end-of-image marker
+
+
+def image_file_problem(path: Path, check_content: bool = True) -> str:
+    """Why an image file cannot be a frame, without decoding it ("" when it looks fine).
+
+    "missing file", "empty file"; with ``check_content`` also "unreadable file (not an
+    image)" (OpenCV knows no decoder for its first bytes) and "unreadable file (truncated)"
+    (a PNG without its IEND chunk, a JPEG without its end-of-image marker). Reads at most
+    the file's first and last bytes.
+    """
+    if not path.is_file():
+        return "missing file"
+    size = path.stat().st_size
+    if size == 0:
+        return "empty file"
+    if not check_content:
+        return ""
+    if not cv2.haveImageReader(str(path)):
+        return "unreadable file (not an image)"
+    with open(path, "rb") as stream:
+        head = stream.read(8)
+        stream.seek(max(size - 64, 0))
+        tail = stream.read().rstrip(b"\x00\r\n ")
+    if head.startswith(b"\x89PNG") and not tail.endswith(_PNG_END):
+        return "unreadable file (truncated)"
+    if head.startswith(b"\xff\xd8") and not tail.endswith(_JPEG_END):
+        return "unreadable file (truncated)"
+    return ""
+
+
 class _IndexedSequence:
     """Common sequence protocol: ``len``, iteration and random access ``frame(i)``."""
 
@@ -502,13 +534,7 @@ class TumRgbdSequence(_IndexedSequence):
             zip(self._color_files, self._depth_files, strict=True)
         ):
             for file in (color_file, depth_file):
-                problem = (
-                    "missing file"
-                    if not file.is_file()
-                    else ("empty file" if file.stat().st_size == 0 else "")
-                )
-                if not problem and self.skip_missing and not cv2.haveImageReader(str(file)):
-                    problem = "unreadable file (not an image)"  # header check, no decoding
+                problem = image_file_problem(file, check_content=self.skip_missing)
                 if not problem:
                     continue
                 if not self.skip_missing:
@@ -782,6 +808,11 @@ class SevenScenesSequence(_IndexedSequence):
                 problem = f"missing file frame-{number:06d}.color.jpg (or .png)"
             elif number not in depth:
                 problem = f"missing file frame-{number:06d}.depth.png"
+            elif skip_missing:
+                for file in (color[number], depth[number]):
+                    if found := image_file_problem(file):
+                        problem = f"{found} {file.name}"
+                        break
             if not problem:
                 continue
             if not skip_missing:
