@@ -148,3 +148,24 @@ def test_seven_scenes_skip_missing(tmp_path: Path) -> None:
         SevenScenesSequence(tmp_path, W, H)
     seq = SevenScenesSequence(tmp_path, W, H, skip_missing=True)
     assert len(seq) == 2 and seq.skipped[0]["reason"] == "missing file frame-000001.depth.png"
+
+
+def test_skipped_frames_and_reasons_are_in_the_recording(tmp_path: Path) -> None:
+    from inseg_log.recorder.record import Recorder
+    from inseg_log.replayer.reader import Recording
+
+    from stages_for_tests import TEST_TABLE, make_config
+
+    folder = _folder(tmp_path, ["1.0", "2.0", "3.0"])
+    (folder / "rgb/1.png").unlink()
+    source = open_source(f"tum:{folder},skip_missing=true", W, H)
+    out = tmp_path / "run.mcap"
+    Recorder(source, make_config(), out, stage_classes=TEST_TABLE).run_all()
+    with Recording.open(out) as rec:
+        assert rec.frames == [0, 2]  # frame numbers are the lists' positions
+        assert rec.manifest is not None
+        described = rec.manifest.source
+    assert described["skipped"] == 1
+    assert described["skipped_frames"] == [
+        {"what": "frame", "file": "rgb/1.png", "reason": "missing file rgb/1.png"}
+    ]
