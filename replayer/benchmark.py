@@ -9,7 +9,10 @@ recording), never the source's.
 
 from __future__ import annotations
 
+import dataclasses
+import os
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -73,6 +76,43 @@ def stage_levels(stage_classes: Sequence[Any]) -> dict[str, int]:
         deps = [produced_by[t] for t in cls.inputs if t in produced_by]
         levels[cls.name] = 1 + max((levels[d] for d in deps), default=-1)
     return levels
+
+
+def _stage_dependencies(stage_inputs: Mapping[str, Sequence[str]]) -> dict[str, set[str]]:
+    """Stage -> the stages whose outputs it reads, from the stage table (table order kept)."""
+    from inseg_log.stages.table import STAGE_TABLE
+
+    produced_by = {c.topic: cls.name for cls in STAGE_TABLE for c in cls.outputs}
+    table = {cls.name: tuple(cls.inputs) for cls in STAGE_TABLE}
+    table.update({k: tuple(v) for k, v in stage_inputs.items() if k not in table})
+    return {
+        name: {produced_by[t] for t in inputs if t in produced_by and produced_by[t] != name}
+        for name, inputs in table.items()
+    }
+
+
+def _rss_mb() -> float:
+    """This process's resident memory now, MiB (Linux /proc; NaN elsewhere)."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+    except (OSError, ValueError, IndexError):
+        return float("nan")
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def _peak_rss_mb() -> float | None:
+    try:
+        import resource
+    except ImportError:  # pragma: no cover - not POSIX
+        return None
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+
+
+def _load() -> float:
+    try:
+        return float(os.getloadavg()[0])
+    except OSError:  # pragma: no cover
+        return float("nan")
 
 
 # -- frames in memory -------------------------------------------------------------------------
@@ -252,6 +292,15 @@ class BenchResult:
     ate_rmse_m: float | None = None
     ate_rmse_unaligned_m: float | None = None
     replay_ms: float | None = None
+    stage_cpu_ms: dict[str, list[float]] = field(default_factory=dict)
+    process_cpu_ms: list[float] = field(default_factory=list)
+    replays: dict[str, dict[str, Any]] = field(default_factory=dict)
+    rss_mb: list[float] = field(default_factory=list)
+    peak_rss_mb: float | None = None
+    frames_in_memory_mb: float = 0.0
+    load_average: list[float] = field(default_factory=list)
+    unet_runtime: str | None = None
+    stage_inputs: dict[str, list[str]] = field(default_factory=dict)
     device: str = "cpu"
     cuda_device: str | None = None
     machine: str = ""
@@ -265,11 +314,15 @@ class BenchResult:
     def recording_overhead(self) -> float:
         """Median wall time per frame with recording / without (same frames, same process;
         medians, so a burst of load from other processes during one run matters less)."""
+        if not self.unrecorded_ms:
+            return float("nan")
         return float(np.median(self.recorded_ms) / max(np.median(self.unrecorded_ms), 1e-9))
 
     @property
     def recording_overhead_mean(self) -> float:
         """The same ratio of mean times (total wall time with recording / without)."""
+        if not self.unrecorded_ms:
+            return float("nan")
         return float(np.sum(self.recorded_ms) / max(np.sum(self.unrecorded_ms), 1e-9))
 
     def map_building(self) -> dict[str, float | None]:
@@ -298,6 +351,95 @@ class BenchResult:
             "growth_ratio": late / early if early and late else None,
         }
 
+    def cpu_total(self) -> dict[str, float | None]:
+        """CPU per frame: the summed thread CPU time of the stages (their own threads only) and
+        the process's CPU time (every thread: library workers, writing, compression)."""
+        stages = (
+            np.sum([np.asarray(v, np.float64) for v in self.stage_cpu_ms.values()], axis=0)
+            if self.stage_cpu_ms
+            else np.zeros(0)
+        )
+        proc = np.asarray(self.process_cpu_ms, np.float64)
+        return {
+            "stages_median_ms": float(np.median(stages)) if stages.size else None,
+            "stages_mean_ms": float(stages.mean()) if stages.size else None,
+            "process_median_ms": float(np.median(proc)) if proc.size else None,
+            "process_mean_ms": float(proc.mean()) if proc.size else None,
+            "floor_ms_on_cores": float(proc.mean()) / max(os.cpu_count() or 1, 1)
+            if proc.size
+            else None,
+        }
+
+    def critical_path(self) -> dict[str, Any]:
+        """The longest chain of dependent stages per frame (stages of a chain run one after the
+        other; stages off it overlap it): its median length in wall and in thread CPU time, and
+        the chain that is critical most often (by wall time)."""
+        deps = _stage_dependencies(self.stage_inputs)
+        names = [n for n in self.stage_ms if n in deps]
+        if not names:
+            return {"wall_median_ms": None, "cpu_median_ms": None, "stages": [], "share": None}
+        frames = min(len(self.stage_ms[n]) for n in names)
+
+        def longest(times: dict[str, list[float]], i: int) -> tuple[float, tuple[str, ...]]:
+            finish: dict[str, tuple[float, tuple[str, ...]]] = {}
+            for n in names:
+                before = max(
+                    (finish[d] for d in deps[n] if d in finish),
+                    key=lambda f: f[0],
+                    default=(0.0, ()),
+                )
+                finish[n] = (before[0] + times[n][i], (*before[1], n))
+            return max(finish.values(), key=lambda f: f[0])
+
+        walls = [longest(self.stage_ms, i) for i in range(frames)]
+        chains = Counter(chain for _, chain in walls)
+        chain, count = chains.most_common(1)[0] if chains else ((), 0)
+        cpu = (
+            [longest(self.stage_cpu_ms, i)[0] for i in range(frames)]
+            if all(n in self.stage_cpu_ms for n in names)
+            else []
+        )
+        return {
+            "wall_median_ms": float(np.median([w for w, _ in walls])) if walls else None,
+            "cpu_median_ms": float(np.median(cpu)) if cpu else None,
+            "stages": list(chain),
+            "share": count / max(frames, 1),
+        }
+
+    def growth(self) -> dict[str, float | None]:
+        """Issue 15's flatness figure: median time per frame over frames 450-499 against 50-99
+        (wall, recorded; and process CPU), target <= x1.3; None below 500 frames."""
+
+        def ratio(values: Sequence[float]) -> tuple[float | None, float | None, float | None]:
+            a = np.asarray(values, np.float64)
+            if a.size < 500:
+                return None, None, None
+            early, late = float(np.median(a[50:100])), float(np.median(a[450:500]))
+            return early, late, late / early if early > 0 else None
+
+        wall = ratio(self.recorded_ms)
+        cpu = ratio(self.process_cpu_ms)
+        return {
+            "frames_50_99_ms": wall[0],
+            "frames_450_499_ms": wall[1],
+            "ratio": wall[2],
+            "cpu_frames_50_99_ms": cpu[0],
+            "cpu_frames_450_499_ms": cpu[1],
+            "cpu_ratio": cpu[2],
+            "target": 1.3,
+        }
+
+    def memory(self) -> dict[str, Any]:
+        """Resident memory during the recorded run: at frames 200 and 1000 (when reached), its
+        peak, and the source frames held in memory by the bench (part of every figure)."""
+        at = {str(n): (self.rss_mb[n - 1] if len(self.rss_mb) >= n else None) for n in (200, 1000)}
+        return {
+            "rss_mb_at_frame": at,
+            "rss_mb_last": self.rss_mb[-1] if self.rss_mb else None,
+            "peak_rss_mb": self.peak_rss_mb,
+            "frames_in_memory_mb": self.frames_in_memory_mb,
+        }
+
     @property
     def replay_speedup(self) -> float | None:
         if not self.replay_ms:
@@ -318,8 +460,12 @@ class BenchResult:
         stages = {}
         for name, ms in self.stage_ms.items():
             component, paper = TABLE3_COMPONENTS.get(name, (name, None))
+            cpu = time_stats(self.stage_cpu_ms.get(name, []))
             stages[name] = {
                 **time_stats(ms),
+                "cpu_median_ms": cpu["median_ms"],
+                "cpu_p90_ms": cpu["p90_ms"],
+                "cpu_mean_ms": cpu["mean_ms"],
                 "level": self.stage_levels.get(name),
                 "paper_component": component,
                 "paper_ms": paper,
@@ -333,7 +479,7 @@ class BenchResult:
             "total_mean_ms": total["mean_ms"],
             "hz": 1e3 / total["median_ms"],
             "unrecorded_median_ms": unrec["median_ms"],
-            "unrecorded_hz": 1e3 / unrec["median_ms"],
+            "unrecorded_hz": 1e3 / unrec["median_ms"] if self.unrecorded_ms else float("nan"),
             "recording_overhead": self.recording_overhead,
             "recording_overhead_mean": self.recording_overhead_mean,
             "bytes_per_frame": self.recording_bytes / max(len(self.frames), 1),
@@ -347,6 +493,13 @@ class BenchResult:
             "map_building": self.map_building(),
             "replay_cluster_ms_per_frame": self.replay_ms,
             "replay_cluster_speedup": self.replay_speedup,
+            "replay": self.replays,
+            "cpu_total": self.cpu_total(),
+            "critical_path": self.critical_path(),
+            "growth": self.growth(),
+            "memory": self.memory(),
+            "load_average": self.load_average,
+            "unet_runtime": self.unet_runtime,
             "machine": self.machine,
             "device": self.device,
             "cuda_device": self.cuda_device,
@@ -356,7 +509,10 @@ class BenchResult:
                 "recorded": self.recorded_ms,
                 "unrecorded": self.unrecorded_ms,
                 "unrecorded_runs": self.unrecorded_runs_ms,
+                "process_cpu": self.process_cpu_ms,
             },
+            "stage_cpu_ms": self.stage_cpu_ms,
+            "rss_mb": self.rss_mb,
             "memory_curve": self.memory_curve,
         }
 
@@ -365,45 +521,94 @@ def format_table3(result: BenchResult) -> str:
     """Table 3 as text: per stage median and p90 ms, the paper's component and ms."""
     js = result.to_json()
     lines = [
-        f"{'stage':<9} {'level':>5} {'median':>8} {'p90':>8}  {'paper':>6}  paper component",
-        "-" * 86,
+        f"{'stage':<9} {'level':>5} {'median':>8} {'p90':>8} {'cpu med':>8} {'cpu p90':>8}"
+        f"  {'paper':>6}  paper component",
+        "-" * 104,
     ]
     for name, s in js["stages"].items():
         paper = f"{s['paper_ms']:.1f}" if s["paper_ms"] is not None else ""
         lines.append(
-            f"{name:<9} {s['level']:>5} {s['median_ms']:>8.1f} {s['p90_ms']:>8.1f}  "
-            f"{paper:>6}  {s['paper_component']}"
+            f"{name:<9} {s['level']:>5} {s['median_ms']:>8.1f} {s['p90_ms']:>8.1f} "
+            f"{s['cpu_median_ms']:>8.1f} {s['cpu_p90_ms']:>8.1f}  {paper:>6}  "
+            f"{s['paper_component']}"
         )
-    lines.append("-" * 86)
+    lines.append("-" * 104)
+    cpu = js["cpu_total"]
     lines.append(
-        f"{'total':<9} {'':>5} {js['total_median_ms']:>8.1f} {js['total_p90_ms']:>8.1f}"
-        f"  {PAPER_TOTAL_MS:>6.1f}  wall-clock per frame, recorded ({js['hz']:.2f} Hz; "
-        f"paper 10.7 Hz)"
+        f"{'total':<9} {'':>5} {js['total_median_ms']:>8.1f} {js['total_p90_ms']:>8.1f} "
+        f"{_f(cpu['process_median_ms']):>8} {'':>8}  {PAPER_TOTAL_MS:>6.1f}  wall-clock per frame, "
+        f"recorded ({js['hz']:.2f} Hz; paper 10.7 Hz); cpu: the process's CPU time per frame"
     )
     lines.append(
         "stages of one level may run concurrently (level 0: slam, slic, unet start "
-        "together); stage times overlap, the total is not their sum"
+        "together); stage times overlap, the total is not their sum; stage cpu = the CPU time "
+        "of the thread that ran the stage (library worker threads not included)"
     )
+    lines += summary_lines(js)
     return "\n".join(lines)
+
+
+def _f(value: float | None, digits: int = 1) -> str:
+    return "n/a" if value is None or value != value else f"{value:.{digits}f}"
+
+
+def summary_lines(js: Mapping[str, Any]) -> list[str]:
+    """CPU totals, critical path, growth window, memory, replay ratios and load, as text."""
+    cpu, crit, growth, mem = js["cpu_total"], js["critical_path"], js["growth"], js["memory"]
+    lines = [
+        f"CPU per frame: stages {_f(cpu['stages_median_ms'])} ms (median of the summed stage "
+        f"thread CPU), process {_f(cpu['process_median_ms'])} ms median, "
+        f"{_f(cpu['process_mean_ms'])} mean (floor on {os.cpu_count()} cores: "
+        f"{_f(cpu['floor_ms_on_cores'])} ms/frame)",
+        f"critical path: {' -> '.join(crit['stages']) or 'n/a'} "
+        f"({_f(None if crit['share'] is None else 100 * crit['share'], 0)} % of frames); "
+        f"median {_f(crit['wall_median_ms'])} ms wall, {_f(crit['cpu_median_ms'])} ms thread CPU",
+        "growth (frames 450-499 vs 50-99): "
+        + (
+            f"{_f(growth['frames_450_499_ms'])} vs {_f(growth['frames_50_99_ms'])} ms wall "
+            f"(x{_f(growth['ratio'], 2)}), process CPU x{_f(growth['cpu_ratio'], 2)}; "
+            f"target <= x{growth['target']}"
+            if growth["ratio"] is not None
+            else "needs 500 frames"
+        ),
+        "memory: RSS "
+        + ", ".join(f"{_f(v, 0)} MiB at frame {k}" for k, v in mem["rss_mb_at_frame"].items())
+        + f", {_f(mem['rss_mb_last'], 0)} MiB at the end, peak {_f(mem['peak_rss_mb'], 0)} MiB "
+        f"(includes {_f(mem['frames_in_memory_mb'], 0)} MiB of source frames held by the bench)",
+    ]
+    for stage, r in js["replay"].items():
+        lines.append(
+            f"replay from {stage}: {r['ms_per_frame']:.1f} ms/frame (x{r['speedup']:.1f} the full "
+            f"run), CPU {r['cpu_ms_per_frame']:.1f} ms/frame (x{r['cpu_speedup']:.1f}); "
+            f"{r['chunks_copied']} chunks copied as bytes, {r['chunks_unpacked']} unpacked; "
+            f"stages run: {', '.join(r['stages_run'])}"
+        )
+    load = js.get("load_average") or []
+    lines.append(
+        "load average (1 min) at start, end: "
+        + ", ".join(f"{v:.1f}" for v in load)
+        + f"; U-Net runtime: {js.get('unet_runtime') or 'n/a'}"
+    )
+    return lines
 
 
 def markdown_table3(result: BenchResult) -> str:
     """Table 3 as GitHub markdown, with the figures below it (for docs/results.md)."""
     js = result.to_json()
     lines = [
-        "| stage | paper component | level | median ms | p90 ms | paper ms |",
-        "|---|---|---:|---:|---:|---:|",
+        "| stage | paper component | level | median ms | p90 ms | CPU median ms | paper ms |",
+        "|---|---|---:|---:|---:|---:|---:|",
     ]
     for name, s in js["stages"].items():
         paper = f"{s['paper_ms']:.1f}" if s["paper_ms"] is not None else ""
         lines.append(
             f"| `{name}` | {s['paper_component']} | {s['level']} | "
-            f"{s['median_ms']:.1f} | {s['p90_ms']:.1f} | {paper} |"
+            f"{s['median_ms']:.1f} | {s['p90_ms']:.1f} | {_f(s['cpu_median_ms'])} | {paper} |"
         )
     lines.append(
-        f"| **total** (wall-clock per frame, recorded) | | | "
+        f"| **total** (wall-clock per frame, recorded; CPU: the process's) | | | "
         f"**{js['total_median_ms']:.1f}** | {js['total_p90_ms']:.1f} | "
-        f"{PAPER_TOTAL_MS:.1f} |"
+        f"{_f(js['cpu_total']['process_median_ms'])} | {PAPER_TOTAL_MS:.1f} |"
     )
     ate = (
         "n/a (no ground-truth poses)"
@@ -431,6 +636,7 @@ def markdown_table3(result: BenchResult) -> str:
         f"- ATE RMSE: {ate}",
         f"- replay from `cluster`: {speedup} faster than the full recorded run",
     ]
+    lines += [f"- {line}" for line in summary_lines(js)]
     return "\n".join(lines)
 
 
@@ -482,8 +688,15 @@ def _read_recording(path: Path) -> dict[str, Any]:
         "est": {},
         "gt": {},
         "memory": {"frame": [], "table_bytes": [], "baseline_bytes": []},
+        "stage_cpu_ms": {},
+        "unet_runtime": None,
     }
     with Recording.open(path) as rec:
+        manifest = rec.manifest
+        out["unet_runtime"] = getattr(manifest, "unet_runtime", None)
+        timing = [t for t in rec.channels if t.startswith("/timing/")]
+        for msg in rec.messages(timing):
+            out["stage_cpu_ms"].setdefault(msg.message.stage, []).append(float(msg.message.cpu_ms))
         topics = [
             t
             for t in ("/features/segments", "/segmap/labels", "/slam/pose", "/gt/pose")
@@ -531,13 +744,17 @@ def run_bench(
     warmup: int = 2,
     replay: bool = True,
     progress: Callable[[str], None] | None = None,
+    unrecorded: bool = True,
+    replay_from: Sequence[str] = ("cluster", "features"),
 ) -> BenchResult:
     """Measure the pipeline on ``spec`` (see the module docstring).
 
     Steps: load the frames into memory; warm up (``warmup`` frames, unmeasured); run them
     without recording; record them to ``out_dir/bench.mcap`` timing every frame; run them
-    without recording again (the unrecorded time per frame is the mean of the two runs); replay
-    the recording from the clustering stage; read N_l, N_s and the poses back.
+    without recording again (the unrecorded time per frame is the mean of the two runs; both
+    skipped with ``unrecorded=False``); replay the recording from each stage of ``replay_from``
+    (wall and process CPU per frame); read N_l, N_s, the poses and the stages' thread CPU times
+    back. The recorded run also samples the process's CPU time and resident memory per frame.
     """
     from inseg_log.manifest import machine_description
     from inseg_log.recorder.record import Recorder
@@ -553,11 +770,32 @@ def run_bench(
 
     # Without recording both before and after the recorded run, so that drifting load from
     # other processes or late warm-up effects do not bias the overhead ratio one way.
-    say(f"without recording: {len(loaded)} frames")
-    before = _unrecorded_run(loaded, config, min(warmup, len(loaded)))
+    load = [_load()]
+    in_memory = sum(
+        a.nbytes
+        for f in loaded.frames
+        for a in (getattr(f, k.name) for k in dataclasses.fields(f))
+        if isinstance(a, np.ndarray)
+    )
+    if unrecorded:
+        say(f"without recording: {len(loaded)} frames")
+        before = _unrecorded_run(loaded, config, min(warmup, len(loaded)))
+    elif warmup:
+        _unrecorded_run(FrameList(loaded.frames[:warmup], {}), config, 0)
+        before = []
+    else:
+        before = []
 
     say(f"recording: {len(loaded)} frames -> {recording}")
     marks: list[float] = []
+    cpu_marks: list[float] = []
+    rss: list[float] = []
+
+    def on_frame(*_: Any) -> None:
+        marks.append(time.perf_counter())
+        cpu_marks.append(time.process_time())
+        rss.append(_rss_mb())
+
     run = make_run_context(config)
     recorder = Recorder(
         loaded,
@@ -566,44 +804,66 @@ def run_bench(
         command=f"bench {spec}",
         force=True,
         run=run,
-        on_frame=lambda *_: marks.append(time.perf_counter()),
+        on_frame=on_frame,
     )
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     summary = recorder.run_all()
     recorded_wall = time.perf_counter() - t0
     recorded = list(np.diff([t0, *marks]) * 1e3)
+    process_cpu = [float(v) for v in np.diff([c0, *cpu_marks]) * 1e3]
     device, cuda_name = _device_names(run.extras)
-    say(f"without recording again: {len(loaded)} frames")
-    after = _unrecorded_run(loaded, config, 0)
-    unrecorded = [float(v) for v in (np.asarray(before) + np.asarray(after)) / 2]
+    if unrecorded:
+        say(f"without recording again: {len(loaded)} frames")
+        after = _unrecorded_run(loaded, config, 0)
+        unrecorded_ms = [float(v) for v in (np.asarray(before) + np.asarray(after)) / 2]
+    else:
+        after, unrecorded_ms = [], []
 
     info = _read_recording(recording)
     ate = _ate(info["est"], info["gt"])
     replay_ms = None
+    replays: dict[str, dict[str, Any]] = {}
     if replay:
         from inseg_log.replayer.replay import replay as replay_recording
 
-        say("replaying from cluster")
-        replay_ms = replay_recording(
-            recording,
-            out_dir / "bench.replay-cluster.mcap",
-            "cluster",
-            force=True,
-            command="bench (replay --from cluster)",
-        ).ms_per_frame
+        full_ms = float(np.mean(recorded))
+        full_cpu = float(np.mean(process_cpu))
+        for stage in replay_from:
+            say(f"replaying from {stage}")
+            c1 = time.process_time()
+            done = replay_recording(
+                recording,
+                out_dir / f"bench.replay-{stage}.mcap",
+                stage,
+                force=True,
+                command=f"bench (replay --from {stage})",
+            )
+            cpu_ms = (time.process_time() - c1) * 1e3 / max(done.frames_replayed, 1)
+            replays[stage] = {
+                "ms_per_frame": done.ms_per_frame,
+                "speedup": full_ms / max(done.ms_per_frame, 1e-9),
+                "cpu_ms_per_frame": cpu_ms,
+                "cpu_speedup": full_cpu / max(cpu_ms, 1e-9),
+                "chunks_copied": done.chunks_copied,
+                "chunks_unpacked": done.chunks_unpacked,
+                "stages_run": list(done.plan.stages),
+            }
+        if "cluster" in replays:
+            replay_ms = replays["cluster"]["ms_per_frame"]
+    load.append(_load())
     mem = info["memory"]
     return BenchResult(
         source=spec,
         frames=[f.index for f in loaded],
         recorded_ms=[float(v) for v in recorded],
-        unrecorded_ms=unrecorded,
+        unrecorded_ms=unrecorded_ms,
         unrecorded_runs_ms=[before, after],
         stage_ms={k: list(v) for k, v in summary.stage_ms.items()},
         stage_levels=stage_levels(STAGE_TABLE),
         recording=recording,
         recording_bytes=summary.bytes,
         recorded_wall_s=recorded_wall,
-        unrecorded_wall_s=float(np.sum(unrecorded)) / 1e3,
+        unrecorded_wall_s=float(np.sum(unrecorded_ms)) / 1e3,
         n_segments=info["n_segments"],
         n_elements=info["n_elements"],
         table_bytes=info["table_bytes"],
@@ -612,6 +872,15 @@ def run_bench(
         ate_rmse_m=ate[0] if ate else None,
         ate_rmse_unaligned_m=ate[1] if ate else None,
         replay_ms=replay_ms,
+        stage_cpu_ms=info["stage_cpu_ms"],
+        process_cpu_ms=process_cpu,
+        replays=replays,
+        rss_mb=rss,
+        peak_rss_mb=_peak_rss_mb(),
+        frames_in_memory_mb=in_memory / 2**20,
+        load_average=load,
+        unet_runtime=info["unet_runtime"],
+        stage_inputs={cls.name: list(cls.inputs) for cls in STAGE_TABLE},
         device=device,
         cuda_device=cuda_name,
         machine=machine_description(),

@@ -110,6 +110,33 @@ def test_bench_json_has_every_key_with_sane_values(
     # the synthetic room has ground-truth poses; SLAM drift over 4 frames is small
     assert 0 <= js["ate_rmse_m"] < 0.1 and 0 <= js["ate_rmse_unaligned_m"] < 0.1
     assert js["replay_cluster_speedup"] > 1.0  # replaying the clustering only is faster
+    # issue 15's figures: thread CPU per stage, CPU totals, critical path, growth, memory, replays
+    for name, stage in js["stages"].items():
+        assert 0 < stage["cpu_median_ms"] <= stage["cpu_p90_ms"], name
+        assert len(js["stage_cpu_ms"][name]) == 4
+    cpu = js["cpu_total"]
+    assert cpu["stages_median_ms"] > 0 and cpu["process_mean_ms"] > 0
+    assert len(js["per_frame_ms"]["process_cpu"]) == 4
+    crit = js["critical_path"]
+    assert crit["stages"] and crit["stages"][-1] == "cluster"  # the table's last stage
+    levels = [js["stages"][n]["level"] for n in crit["stages"]]
+    assert levels == sorted(levels) and len(set(levels)) == len(levels)  # a dependency chain
+    chain_sum = sum(js["stages"][n]["median_ms"] for n in crit["stages"])
+    assert crit["wall_median_ms"] >= max(s["median_ms"] for s in js["stages"].values()) * 0.5
+    assert crit["wall_median_ms"] <= chain_sum * 2 + 1
+    assert js["growth"]["ratio"] is None  # needs 500 frames
+    mem = js["memory"]
+    assert mem["rss_mb_at_frame"]["200"] is None and mem["rss_mb_last"] > 50
+    assert mem["peak_rss_mb"] >= mem["rss_mb_last"] and mem["frames_in_memory_mb"] > 0
+    assert set(js["replay"]) == {"cluster", "features"}
+    assert js["replay"]["cluster"]["stages_run"] == ["cluster"]
+    assert "unet" in js["replay"]["features"]["stages_run"]  # /unet/outputs is never recorded
+    assert js["replay"]["cluster"]["chunks_copied"] > 0
+    assert js["replay"]["cluster"]["chunks_unpacked"] == 0
+    assert js["replay"]["cluster"]["ms_per_frame"] == js["replay_cluster_ms_per_frame"]
+    assert len(js["load_average"]) == 2
+    assert js["unet_runtime"].split()[0] in ("onnxruntime", "torch")
+    assert "critical path:" in result.stdout and "replay from features" in result.stdout
     map_stages = ("surface", "slam", "slic", "merge", "segmap")
     slowest_map_stage = max(js["stages"][n]["median_ms"] for n in map_stages)
     assert js["map_building"]["median_ms"] >= slowest_map_stage

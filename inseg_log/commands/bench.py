@@ -47,8 +47,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=2,
         help="unmeasured warm-up frames before the runs (default 2)",
     )
+    parser.add_argument("--no-replay", action="store_true", help="skip the replay measurements")
     parser.add_argument(
-        "--no-replay", action="store_true", help="skip the replay-from-clustering measurement"
+        "--replay-from",
+        default="cluster,features",
+        metavar="STAGES",
+        help="comma-separated stages to replay the recording from (default cluster,features)",
+    )
+    parser.add_argument(
+        "--no-unrecorded",
+        action="store_true",
+        help="skip the two runs without recording (no overhead ratio; a third of the time)",
     )
     add_config_options(parser)
 
@@ -68,6 +77,13 @@ def run(args: argparse.Namespace) -> int:
     if args.warmup < 0:
         raise ConfigError(f"--warmup must be >= 0, got {args.warmup}")
     config = config_from_args(args)
+    from inseg_log.stages.table import STAGE_TABLE
+
+    stages = [s.strip() for s in args.replay_from.split(",") if s.strip()]
+    known = [cls.name for cls in STAGE_TABLE]
+    unknown = [s for s in stages if s not in known]
+    if unknown:
+        raise ConfigError(f"--replay-from: unknown stage {unknown[0]!r}; known: {', '.join(known)}")
     with tempfile.TemporaryDirectory(prefix="inseg-bench-") as tmp:
         out = args.out if args.out is not None else Path(tmp)
         result = run_bench(
@@ -79,6 +95,8 @@ def run(args: argparse.Namespace) -> int:
             warmup=args.warmup,
             replay=not args.no_replay,
             progress=lambda text: print(text, file=sys.stderr, flush=True),
+            unrecorded=not args.no_unrecorded,
+            replay_from=stages,
         )
         js = result.to_json()
         device = js["device"] + (f" ({js['cuda_device']})" if js["cuda_device"] else "")
@@ -105,11 +123,6 @@ def run(args: argparse.Namespace) -> int:
             )
         else:
             print("ATE RMSE: no ground-truth poses in the source")
-        if js["replay_cluster_speedup"] is not None:
-            print(
-                f"replay from cluster: {js['replay_cluster_ms_per_frame']:.1f} ms/frame, "
-                f"x{js['replay_cluster_speedup']:.1f} faster than the full run"
-            )
         if args.plot:
             print(f"wrote {plot_times(result, args.plot)}")
         if args.memory_plot:
