@@ -108,7 +108,10 @@ class Recording:
             raise RecordingError(f"{path}: no such file")
         if path.is_dir():
             raise RecordingError(f"{path}: is a directory, not an MCAP file")
-        stream = open(path, "rb")  # noqa: SIM115 - owned by the Recording
+        try:
+            stream = open(path, "rb")  # noqa: SIM115 - owned by the Recording
+        except OSError as exc:  # permission denied, I/O error
+            raise RecordingError(f"{path}: cannot read: {exc.strerror or exc}") from None
         try:
             magic = stream.read(8)
             if magic != b"\x89MCAP0\r\n":

@@ -58,3 +58,21 @@ def human_bytes(n: float) -> str:
             return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
         n /= 1024
     return f"{n:.1f} GiB"
+
+
+def require_display(what: str = "a rerun viewer") -> None:
+    """ConfigError (one line) when ``what`` cannot be opened: no display on Linux.
+
+    ``INSEG_LOG_ASSUME_DISPLAY=1`` skips the check (a viewer reached some other way).
+    """
+    import os
+
+    from inseg_log.errors import ConfigError
+
+    if sys.platform != "linux" or os.environ.get("INSEG_LOG_ASSUME_DISPLAY"):
+        return
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise ConfigError(
+            f"no display to open {what} on (DISPLAY and WAYLAND_DISPLAY unset): "
+            "use --save OUT.rrd, or --serve and connect a viewer from another machine"
+        )

@@ -72,6 +72,10 @@ def run(args: argparse.Namespace) -> int:
 
         if args.rerun not in ("spawn", "serve"):
             check_output(Path(args.rerun), args.force)
+        if args.rerun == "spawn":
+            from inseg_log.commands.common import require_display
+
+            require_display()
         from inseg_log.commands.view import serve_options_from
 
         viewer = make_live_viewer(args.rerun, serve=serve_options_from(args, "rerun-"))

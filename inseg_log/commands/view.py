@@ -130,6 +130,9 @@ def run(args: argparse.Namespace) -> int:
     elif args.serve:
         sink = Sink(serve=serve_options_from(args))
     else:
+        from inseg_log.commands.common import require_display
+
+        require_display()
         sink = Sink(spawn=True)
     try:
         summary = view_recording(args.recording, sink, frames, config)
