@@ -66,6 +66,8 @@ def check_output(path: Path, force: bool, inputs: Sequence[Path | str] = ()) -> 
     parent = path.parent if str(path.parent) else Path(".")
     if parent.exists() and not parent.is_dir():
         raise OutputError(f"cannot write {path}: {parent} is not a directory")
+    if parent.is_dir() and not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(f"cannot write {path}: permission denied in {parent}")
 
 
 def temporary_path(path: Path) -> Path:
