@@ -1,0 +1,64 @@
+"""`inseg-log bench-slam`: our SLAM and Open3D's tensor SLAM side by side on the same frames."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from inseg_log.algorithms.slam import SlamConfig
+from inseg_log.algorithms.trajectory_metrics import ate_rmse
+from inseg_log.cli import main
+from inseg_log.replayer.slam_benchmark import compare, run_open3d, run_ours
+from inseg_log.sources.synthetic import SyntheticConfig, SyntheticSource
+
+SPEC = "synthetic:seed=1004,noise=false"
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return list(SyntheticSource(SyntheticConfig(seed=1004, frames=10, width=160, height=120,
+                                                noise=False)))  # fmt: skip
+
+
+def test_both_systems_track_exact_depth(frames):
+    gt = np.array([f.gt_pose for f in frames])
+    ours = run_ours(frames, SlamConfig())
+    theirs = run_open3d(frames, 0.02, 0.1, 3.5)
+    for run, bound in ((ours, 0.02), (theirs, 0.05)):  # Open3D drifts more at 160x120
+        assert run.poses.shape == (10, 4, 4)
+        np.testing.assert_allclose(run.poses[0], gt[0])  # both start at the GT first pose
+        assert ate_rmse(run.poses, gt, align=False) < bound
+        assert len(run.wall_ms) == len(run.cpu_ms) == 10 and np.all(run.wall_ms > 0)
+    # The camera moved: a trajectory stuck at the first pose would fail the bound above.
+    assert np.linalg.norm(gt[-1, :3, 3] - gt[0, :3, 3]) > 0.05
+
+
+def test_compare_reports_both_and_the_ratio(frames):
+    r = compare("room", frames, SlamConfig())
+    ours, theirs = r["ours"], r["open3d"]
+    assert r["ratio_ours_over_open3d"]["ate_aligned"] == pytest.approx(
+        ours["ate_aligned_m"] / theirs["ate_aligned_m"]
+    )
+    assert ours["ate_sim3_aligned_m"] <= ours["ate_aligned_m"] + 1e-12  # scale is one more dof
+    assert ours["keyframes"] >= 1 and ours["keyframe_store_bytes"] < ours["snapshot_bytes"]
+    assert ours["states"] == {"tracking": 10}
+
+
+def test_cli_writes_json(tmp_path, capsys):
+    out = tmp_path / "slam.json"
+    args = ["bench-slam", SPEC, "--frames", "6", "--width", "160", "--height", "120"]
+    assert main([*args, "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    (seq,) = doc["sequences"]
+    assert seq["frames"] == 6 and seq["width"] == 160 and "open3d" in seq
+    assert doc["slam_config"]["voxel_size"] == 0.02 and len(doc["load_average"]) == 3
+    assert "ours ATE" in capsys.readouterr().out
+
+
+def test_cli_bad_input_is_one_line(tmp_path, capsys):
+    assert main(["bench-slam", SPEC, "--frames", "0"]) == 2
+    assert main(["bench-slam", f"7scenes:{tmp_path / 'missing'}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("inseg-log bench-slam: error:") for line in err)
