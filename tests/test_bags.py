@@ -20,7 +20,8 @@ from scipy.spatial.transform import Rotation
 from test_mcap_input import ros2_bag  # noqa: F401  (the fixture, shared)
 
 from inseg_log.frame import Intrinsics
-from inseg_log.sources.bag_input import BagSource, decode_compressed, register_depth, sniff_format
+from inseg_log.sources.bag_input import BagSource, decode_compressed, sniff_format
+from inseg_log.sources.depth_registration import register_depth
 from inseg_log.sources.errors import SourceError
 from inseg_log.sources.spec import open_source
 
