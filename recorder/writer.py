@@ -56,8 +56,8 @@ def check_output(path: Path, force: bool, inputs: Sequence[Path | str] = ()) -> 
     for source in inputs:
         if source is not None and same_file(path, Path(source)):
             raise SameFileError(
-                f"{path} is the input {source}: choose another output (inputs are never "
-                "overwritten, not even with --force)"
+                f"{path} is the input {source}: the output must not be the input (inputs are "
+                "never overwritten, not even with --force)"
             )
     if path.is_dir():
         raise OutputExistsError(f"{path} is a directory; give a file name")
