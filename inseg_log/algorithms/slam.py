@@ -102,7 +102,7 @@ class SlamConfig(BaseModel):
     )
     lost_after: int = Field(3, ge=1, description="Rejected frames in a row that mean 'lost'.")
     max_keyframes: int = Field(
-        600, ge=1, description="Keyframe store capacity (1.2 KiB of code + pose per keyframe)."
+        600, ge=1, description="Keyframe store capacity (2536 bytes of code + pose per keyframe)."
     )
     keyframe_min_translation: float = Field(
         0.10, gt=0, description="A fused frame becomes a keyframe when every stored keyframe is "
