@@ -126,7 +126,7 @@ def refuse_output_over_input(args: argparse.Namespace) -> None:
             if same_file(Path(value), source):
                 option = "--" + name.replace("_", "-")
                 raise SameFileError(
-                    f"{option} {value} is the input {source}: choose another output "
+                    f"{option} {value} is the input {source}: the output must not be the input "
                     "(inputs are never overwritten, not even with --force)"
                 )
 

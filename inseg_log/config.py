@@ -7,6 +7,7 @@ overrides, and is validated once. Errors name the field and the reason in one li
 from __future__ import annotations
 
 import json
+import math
 import tomllib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -21,11 +22,26 @@ from inseg_log.errors import ConfigError
 __all__ = ["PipelineConfig", "StrictModel", "build_config", "pipeline_config_model"]
 
 
+#: Processing resolutions the kernels support (the SLIC grid, U-Net strides and the label map's
+#: ray casting are sized for camera images; 100000 px wide exhausts memory inside numba).
+MIN_SIDE, MAX_SIDE = 16, 2048
+
+
 class CameraConfig(StrictModel):
     """How source frames are brought to the processing resolution and encoded."""
 
-    width: int = Field(320, gt=0, description="processing width in pixels (the paper: 320)")
-    height: int = Field(240, gt=0, description="processing height in pixels (the paper: 240)")
+    width: int = Field(
+        320,
+        ge=MIN_SIDE,
+        le=MAX_SIDE,
+        description=f"processing width in pixels (the paper: 320; {MIN_SIDE}..{MAX_SIDE})",
+    )
+    height: int = Field(
+        240,
+        ge=MIN_SIDE,
+        le=MAX_SIDE,
+        description=f"processing height in pixels (the paper: 240; {MIN_SIDE}..{MAX_SIDE})",
+    )
     depth_encoding: Literal["16UC1", "32FC1"] = Field(
         "16UC1",
         description="depth on the wire: 16UC1 millimetres (Kinect, RealSense) or 32FC1 metres",
@@ -36,9 +52,14 @@ class RecorderConfig(StrictModel):
     """How recordings are written."""
 
     compression: Literal["zstd", "lz4", "none"] = "zstd"
-    chunk_size: int = Field(4 * 1024 * 1024, gt=0, description="MCAP chunk size in bytes")
+    chunk_size: int = Field(
+        4 * 1024 * 1024, ge=1024, le=1 << 30, description="MCAP chunk size in bytes"
+    )
     snapshot_interval: int = Field(
-        25, ge=0, description="write stateful stages' snapshots every N frames (0 = never)"
+        25,
+        ge=0,
+        le=1 << 20,
+        description="write stateful stages' snapshots every N frames (0 = never)",
     )
     concurrent: bool = Field(
         True, description="run independent stages of a frame in parallel threads"
@@ -46,15 +67,21 @@ class RecorderConfig(StrictModel):
     workers: int = Field(
         3,
         ge=1,
+        le=64,
         description="threads for concurrent stages (3 on 2 cores: the U-Net starts at once)",
     )
     threads: int = Field(
-        2, ge=1, description="OpenCV / BLAS / torch thread pools (fixed for repeatable runs)"
+        2,
+        ge=1,
+        le=256,
+        description="OpenCV / BLAS / torch thread pools (fixed for repeatable runs)",
     )
 
 
 class _PipelineConfigBase(StrictModel):
-    seed: int = Field(0, description="seed for every random choice the pipeline makes")
+    seed: int = Field(
+        0, ge=0, le=2**32 - 1, description="seed for every random choice the pipeline makes"
+    )
     camera: CameraConfig = Field(default_factory=CameraConfig)
     recorder: RecorderConfig = Field(default_factory=RecorderConfig)
 
@@ -85,12 +112,15 @@ PipelineConfig = _default_model()
 
 
 def format_validation_error(error: ValidationError, prefix: str = "") -> str:
-    """One line naming the first invalid field and the reason."""
+    """One line naming the first invalid field and the reason (and the value, kept short: a
+    whole section is never printed)."""
     first = error.errors()[0]
     location = ".".join(str(part) for part in first["loc"]) or "config"
-    reason = first["msg"]
-    if "input" in first and first["type"] not in ("missing",):
-        reason += f" (got {first['input']!r})"
+    reason = first["msg"].removeprefix("Value error, ")
+    value = first.get("input")
+    if "input" in first and first["type"] not in ("missing",) and not isinstance(value, dict):
+        text = repr(value)  # a whole section (a dict) is never printed
+        reason += f" (got {text[:77] + '...' if len(text) > 80 else text})"
     more = f" (+{error.error_count() - 1} more)" if error.error_count() > 1 else ""
     return f"{prefix}invalid config: {location}: {reason}{more}"
 
@@ -133,14 +163,85 @@ def load_config_file(path: Path) -> dict[str, Any]:
         if path.suffix.lower() == ".toml":
             return tomllib.loads(text)
         loaded = yaml.safe_load(text)
-    except (tomllib.TOMLDecodeError, yaml.YAMLError, UnicodeDecodeError, OSError) as exc:
-        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"cannot read config file {path}: {_yaml_reason(exc)}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, OSError) as exc:
+        if isinstance(exc, OSError):
+            reason = exc.strerror or type(exc).__name__
+        else:  # tomllib's message ends with "(at line L, column C)"
+            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise ConfigError(f"cannot read config file {path}: {reason}") from None
     if loaded is None:
         return {}
     if not isinstance(loaded, dict):
         raise ConfigError(f"config file {path} must hold a mapping at the top level")
     return loaded
+
+
+def _yaml_reason(exc: yaml.YAMLError) -> str:
+    """A YAML error as "problem at line L, column C" (1-based, as editors count)."""
+    mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
+    problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+    if mark is None:
+        return problem
+    return f"{problem} (at line {mark.line + 1}, column {mark.column + 1})"
+
+
+#: Fields whose value is a window side in pixels centred on a pixel: odd (or 1 = off).
+_ODD_SUFFIXES = ("_window", "_diameter")
+
+
+def check_bounds(config: BaseModel) -> None:
+    """Rules every stage's config obeys beyond its field types (ConfigError naming the field):
+    every number finite, window sides odd, and each ``min_X``/``max_X`` (``X_min``/``X_max``)
+    pair ordered."""
+    problem = _first_problem(config, "")
+    if problem:
+        raise ConfigError(f"invalid config: {problem}")
+
+
+def _first_problem(model: BaseModel, prefix: str) -> str | None:
+    values = {name: getattr(model, name) for name in type(model).model_fields}
+    for name, value in values.items():
+        path = f"{prefix}{name}"
+        if isinstance(value, BaseModel):
+            found = _first_problem(value, path + ".")
+            if found:
+                return found
+            continue
+        items = value if isinstance(value, list | tuple) else [value]
+        for item in items:
+            if isinstance(item, float) and not math.isfinite(item):
+                return f"{path}: must be a finite number (got {item!r})"
+        if (
+            name.endswith(_ODD_SUFFIXES)
+            and isinstance(value, int)
+            and not isinstance(value, bool)
+            and value > 1
+            and value % 2 == 0
+        ):
+            return f"{path}: a window side must be odd (got {value})"
+    for name, low in values.items():
+        for high_name in _partner(name):
+            high = values.get(high_name)
+            if (
+                isinstance(low, int | float)
+                and isinstance(high, int | float)
+                and not isinstance(low, bool)
+                and low >= high
+            ):
+                return (
+                    f"{prefix}{name}: must be below {prefix}{high_name} ({high}) (got {low})"
+                )
+    return None
+
+
+def _partner(name: str) -> list[str]:
+    if name.startswith("min_"):
+        return ["max_" + name[4:]]
+    if name.endswith("_min"):
+        return [name[:-4] + "_max"]
+    return []
 
 
 def build_config(
@@ -159,9 +260,11 @@ def build_config(
         data = _deep_merge(data, layer)
     data = apply_overrides(data, overrides)
     try:
-        return model.model_validate(data)
+        config = model.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(format_validation_error(exc)) from None
+    check_bounds(config)
+    return config
 
 
 def _deep_merge(base: dict[str, Any], layer: Mapping[str, Any]) -> dict[str, Any]:
@@ -172,3 +275,39 @@ def _deep_merge(base: dict[str, Any], layer: Mapping[str, Any]) -> dict[str, Any
         else:
             merged[key] = value
     return merged
+
+
+def _changed_keys(a: Any, b: Any, prefix: str) -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out: list[str] = []
+        for key in sorted(set(a) | set(b)):
+            out += _changed_keys(a.get(key), b.get(key), f"{prefix}.{key}")
+        return out
+    return [] if a == b else [prefix]
+
+
+def refuse_unreplayed_changes(
+    recorded: BaseModel, config: BaseModel, stage_classes: Iterable[Any], run: Iterable[str]
+) -> None:
+    """ConfigError when ``config`` changes a setting of a stage that a replay does not run
+    (``run``: the stages it runs): the change would do nothing yet be written to the manifest.
+
+    ``recorded``: the recording's own config (validated the same way, without overrides).
+    """
+    running = set(run)
+    old, new = recorded.model_dump(mode="json"), config.model_dump(mode="json")
+    changed: dict[str, list[str]] = {}
+    for cls in stage_classes:
+        if cls.name in running:
+            continue
+        keys = _changed_keys(old.get(cls.config_key), new.get(cls.config_key), cls.config_key)
+        if keys:
+            changed[cls.name] = keys
+    if changed:
+        names = list(changed)
+        keys = [k for v in changed.values() for k in v]
+        raise ConfigError(
+            f"{', '.join(keys)} would change stage{'s' if len(names) > 1 else ''} "
+            f"{', '.join(names)}, which this replay does not run: replay --from "
+            f"{names[0]} (or earlier) to change {'them' if len(names) > 1 else 'it'}"
+        )

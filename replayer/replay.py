@@ -27,7 +27,7 @@ from mcap.exceptions import McapError
 
 from inseg_log.arrays import unpack_array
 from inseg_log.camera import SOURCE_TOPICS
-from inseg_log.config import build_config, pipeline_config_model
+from inseg_log.config import build_config, pipeline_config_model, refuse_unreplayed_changes
 from inseg_log.errors import ConfigError, InputError, RecordingError
 from inseg_log.manifest import (
     MANIFEST_METADATA,
@@ -397,6 +397,9 @@ class Replayer:
             self.config = replay_config(manifest, self.table, self.overrides, config_path)
             recorded = [t for t, c in self.rec.channels.items() if c.message_count]
             self.plan = plan_replay(self.table, from_stage, recorded)
+            refuse_unreplayed_changes(  # a --set for a stage not replayed would do nothing
+                replay_config(manifest, self.table), self.config, self.table, self.plan.stages
+            )
             self.rec.check_schemas([*self.plan.fed, *self.plan.copied])
             self.written, self.replayed = select_frames(
                 self.rec.frames, self.rec.processed_frames(), self.frames
