@@ -67,7 +67,9 @@ class GoodConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    bins: int = Field(default=5, ge=1, description="Bins per side of each projection (n); 3n^2-d.")
+    bins: int = Field(
+        default=5, ge=1, le=64, description="Bins per side of each projection (n); 3n^2-d."
+    )
     margin: float = Field(
         default=0.02,
         ge=0.0,
