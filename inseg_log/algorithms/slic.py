@@ -37,7 +37,7 @@ class SlicConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    n_superpixels: int = Field(250, ge=1, description="Target superpixel count K (~250).")
+    n_superpixels: int = Field(250, ge=1, le=100_000, description="Target superpixel count K.")
     alpha: float = Field(110.0, ge=0, description="Weight of the normal distance d_n (eq. 1).")
     beta: float = Field(0.5, ge=0, description="Weight of the pixel distance d_xy (eq. 1).")
     iterations: int = Field(5, ge=1, le=50, description="Assignment/update iterations.")
