@@ -22,5 +22,13 @@ command -v "$PYTHON" >/dev/null 2>&1 || PYTHON=python3
 
 [[ -x .venv/bin/python ]] || "$PYTHON" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -c constraints.txt -e ".${extras}"
+# The recorder/replayer/schemas folders install as inseg_log.* subpackages, so setuptools maps
+# the editable install with an import hook and prints an "Editable installation" notice about it
+# (information only, nothing to act on): hidden.
+PYTHONWARNINGS="ignore:Editable installation" \
+  .venv/bin/python -m pip install -q -c constraints.txt -e ".${extras}"
+# Compile the numba kernels now (into numba's cache: __pycache__ next to the sources, or
+# $NUMBA_CACHE_DIR), so the first frame of the first run does not wait 10-20 s for them.
+echo "setup: compiling the numba kernels (once; 15-60 s)" >&2
+.venv/bin/python -m inseg_log.warmup
 echo "setup: ready (.venv/bin/inseg-log)" >&2

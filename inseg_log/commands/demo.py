@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from inseg_log.commands.common import add_config_options, command_line, config_from_args
@@ -33,6 +34,9 @@ def run(args: argparse.Namespace) -> int:
     from inseg_log.stages.context import make_run_context
 
     config = config_from_args(args)
+    from inseg_log.warmup import start_warmup
+
+    start_warmup(say=lambda text: print(f"inseg-log demo: {text}", file=sys.stderr))
     force = args.output == DEFAULT_OUTPUT
     check_output(args.output, force)
     source = open_source(
@@ -57,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     )
     with progress:
         summary = recorder.run_all()
-    print_summary(summary)
+    print_summary(summary, progress.first_done)
     print(f"next: inseg-log info {args.output}  |  inseg-log view {args.output} --save demo.rrd")
     if summary.signal == 15:  # SIGTERM: 128 + 15, as a shell reports it
         return 143

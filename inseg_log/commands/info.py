@@ -53,7 +53,19 @@ def describe(rec: Recording) -> dict[str, Any]:
         "timing": timing_summary(rec),
         "manifest": json.loads(manifest.model_dump_json()) if manifest else None,
         "summary": rec.run_summary,
+        "frame_timing": _frame_timing(rec),
     }
+
+
+def _frame_timing(rec: Recording) -> dict[str, float | None] | None:
+    """The recorder's per-frame wall time: median over the frames after the first, p90, and the
+    first frame (the warm-up); None for recordings made before these were recorded."""
+    from inseg_log.frame_timing import FrameTiming
+
+    timing = FrameTiming.from_metadata(rec.run_summary)
+    if timing is None:
+        return None
+    return {"median_ms": timing.median_ms, "p90_ms": timing.p90_ms, "first_ms": timing.first_ms}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -107,7 +119,15 @@ def run(args: argparse.Namespace) -> int:
                 f"(cpu median {t['cpu_median_ms']:.2f})"
             )
         total = sum(t["median_ms"] for t in info["timing"].values())
-        print(f"    {'sum':<12} median {total:7.2f}")
+        print(f"    {'sum':<12} median {total:7.2f}  (stages overlap: not the frame's time)")
+    frame = info["frame_timing"]
+    if frame:
+        from inseg_log.frame_timing import FrameTiming
+
+        timing = FrameTiming(
+            info["processed_frames"], frame["first_ms"], frame["median_ms"], frame["p90_ms"]
+        )
+        print(f"  {timing.format_line()}")
     if args.config and manifest:
         print(json.dumps(manifest["config"], indent=2))
     return 0
