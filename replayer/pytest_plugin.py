@@ -9,7 +9,9 @@ inseg-log gets the fixture::
 
 ``golden_replay(name, stage)`` replays ``<golden dir>/<name>.mcap`` from ``stage`` into a
 temporary file and fails with the diff report when any message diverges (bit-exact by default;
-``rtol``/``atol`` loosen float comparisons). ``pytest --update-goldens`` first rewrites each golden
+``rtol``/``atol`` loosen float comparisons, ``tol`` takes ``diff --tol`` specs such as
+``"/merge/segments=partition"``, so a refactor that renumbers segments but keeps the partition
+passes). ``pytest --update-goldens`` first rewrites each golden
 once per session by re-running its full pipeline from its camera channels with the current code
 (``replay --from`` the table's first stage), keeping the golden's config.
 
@@ -26,7 +28,7 @@ from typing import Any
 
 import pytest
 
-from inseg_log.replayer.diff import DiffOptions, DiffReport, diff_recordings
+from inseg_log.replayer.diff import DiffOptions, DiffReport, diff_recordings, parse_tolerance
 from inseg_log.replayer.replay import FrameRange, replay
 from inseg_log.stage import Stage
 
@@ -110,6 +112,7 @@ class GoldenReplay:
         rtol: float = 0.0,
         atol: float = 0.0,
         ignore: Sequence[str] = (),
+        tol: Sequence[str] = (),
         stage_classes: Sequence[type[Stage]] | None = None,
     ) -> DiffReport:
         """Replay golden ``name`` from ``stage``; fail the test when anything diverges.
@@ -121,6 +124,9 @@ class GoldenReplay:
             overrides: config changes for the replay (also used when updating), e.g. paths.
             rtol, atol: float tolerance of the comparison (default bit-exact).
             ignore: extra ``TOPIC[.FIELD]`` patterns to leave out.
+            tol: per-channel tolerances in ``inseg-log diff --tol`` form, e.g.
+                ``["/cluster/image=partition:0.99", "/slam/pose=pose:0.001,0.1deg"]``
+                (label images as partitions whatever their numbering, poses by their error).
             stage_classes: the stage table (default: the package's STAGE_TABLE).
 
         Returns the (equal) diff report.
@@ -150,7 +156,13 @@ class GoldenReplay:
             command=f"golden_replay({name!r}, {stage!r})",
         )
         range_ = FrameRange.parse(frames) if isinstance(frames, str) else frames
-        options = DiffOptions(rtol=rtol, atol=atol, ignore=tuple(ignore), frames=range_)
+        options = DiffOptions(
+            rtol=rtol,
+            atol=atol,
+            tolerances=dict(parse_tolerance(t) for t in tol),
+            ignore=tuple(ignore),
+            frames=range_,
+        )
         report = diff_recordings(out, golden, options, stage_classes=table)
         if not report.equal:
             pytest.fail(

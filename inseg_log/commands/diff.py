@@ -23,8 +23,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--tol",
         action="append",
         default=[],
-        metavar="TOPIC.FIELD=RTOL,ATOL",
-        help="tolerance of one field (fnmatch pattern; repeatable, the last match wins)",
+        metavar="PATTERN=SPEC",
+        help="tolerance of a channel or field (fnmatch pattern; repeatable, the last match "
+        "wins). SPEC: RTOL,ATOL (floats); partition[:MIN_ARI[,MAX_CHANGED]] (label images and "
+        "id arrays as partitions, whatever the id numbering: e.g. /cluster/image=partition:0.99);"
+        " pose:METRES[,ANGLE[deg|rad]] (e.g. /slam/pose=pose:0.001,0.1deg)",
     )
     parser.add_argument(
         "--ignore",
