@@ -153,3 +153,51 @@ def test_no_half_written_rrd_on_failure(world: Path, cli) -> None:
     _one_line_error(result, 2, "chunk 0")
     assert not out.exists()
     assert not [p for p in world.iterdir() if p.name.startswith(".half.rrd")]
+
+
+def test_frames_never_extends_a_shorter_source(tmp_path: Path, cli, unet_checkpoint: str) -> None:
+    out = tmp_path / "short.mcap"
+    result = cli(
+        "record", "synthetic:frames=3", "--frames", "8", "-o", str(out), "--no-progress",
+        "--set", "camera.width=64", "--set", "camera.height=48",
+        "--set", f"unet.checkpoint={unet_checkpoint}",
+    )
+    assert result.returncode == 0, result.stderr
+    assert "ended after 3 frames" in result.stdout
+    from inseg_log.replayer.reader import Recording
+
+    with Recording.open(out) as rec:
+        assert rec.frames == [0, 1, 2]
+
+
+def test_sigterm_exits_143_with_a_finished_file(tmp_path: Path, unet_checkpoint: str) -> None:
+    import signal
+    import time
+
+    out = tmp_path / "term.mcap"
+    proc = subprocess.Popen(
+        [
+            sys.executable, "-m", "inseg_log.cli", "record", "synthetic:frames=500", "-o",
+            str(out), "--no-progress", "--set", "camera.width=64", "--set", "camera.height=48",
+            "--set", f"unet.checkpoint={unet_checkpoint}", "--set", "recorder.snapshot_interval=0",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        partial = tmp_path / "term.mcap.partial"
+        deadline = time.monotonic() + 240
+        while not (partial.exists() and partial.stat().st_size > 20_000):
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143, stderr
+    assert "Traceback" not in stderr
+    from inseg_log.replayer.reader import Recording
+
+    with Recording.open(out) as rec:
+        assert rec.run_summary["interrupted"] == "True" and 0 < len(rec.frames) < 500
