@@ -285,9 +285,12 @@ class Recorder:
             self._write_status(self._in_flight, processed=False, reason="interrupted")
         try:
             self.pipeline.close()
-        except BaseException as exc:
+        except Exception as exc:
             self._fail(exc, t0)
-        self._finish(t0)
+        try:
+            self._finish(t0)
+        except Exception as exc:  # e.g. the disk filled up while writing the index
+            self._fail(exc, t0)
         return self.summary
 
     def _finish(self, t0: float, failed: str = "") -> Path:

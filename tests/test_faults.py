@@ -215,3 +215,18 @@ def test_record_cli_reports_the_kept_file_in_one_line(tmp_path: Path, cli) -> No
     assert result.stderr.strip().count("\n") == 0 and "directory" in result.stderr
     assert "Traceback" not in result.stderr
     assert not out.exists()
+
+
+def test_a_disk_that_fills_while_finishing_keeps_the_partial(tmp_path: Path, small_disk) -> None:
+    full = tmp_path / "full.mcap"
+    _recorder(full, TinySource(6), "recorder.chunk_size=4000").run_all()
+    size = full.stat().st_size
+    small_disk(size - 40)  # everything but the end of the summary section fits
+    path = tmp_path / "run.mcap"
+    with pytest.raises(RecordFailedError) as info:
+        _recorder(path, TinySource(6), "recorder.chunk_size=4000").run_all()
+    assert "No space left on device" in str(info.value) and "run.mcap.partial" in str(info.value)
+    assert not path.exists() and (tmp_path / "run.mcap.partial").exists()
+    report = recover(tmp_path / "run.mcap.partial", tmp_path / "fixed.mcap")
+    with Recording.open(tmp_path / "fixed.mcap") as rec:
+        assert rec.frames == list(range(len(rec.frames))) and report.frames == len(rec.frames)
