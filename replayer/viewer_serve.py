@@ -18,6 +18,7 @@ refuses a taken port with one line, and checks that the server really listens be
 from __future__ import annotations
 
 import ipaddress
+import re
 import signal
 import socket
 import sys
@@ -71,6 +72,18 @@ def check_bind(address: str) -> str:
             f"--bind {address!r}: expected an IP address (127.0.0.1, ::1, 0.0.0.0)"
         ) from None
     return address
+
+
+_MEMORY_LIMIT = re.compile(r"^\d+(\.\d+)?(%|[KMGT]i?B|B)$")
+
+
+def check_memory_limit(text: str) -> str:
+    """``text`` if rerun accepts it as a memory limit ("1GiB", "500MB", "25%"), else ConfigError."""
+    if not _MEMORY_LIMIT.match(text.strip()):
+        raise ConfigError(
+            f"--server-memory-limit {text!r}: expected a size such as 1GiB, 500MB or 25%"
+        )
+    return text.strip()
 
 
 def _family(address: str) -> socket.AddressFamily:
@@ -165,9 +178,15 @@ class StartedServer:
 
 def make_server_sink(options: ServeOptions) -> StartedServer:
     """A ``GrpcServerSink`` for ``options`` (not listening until ``rec.set_sinks``)."""
+    memory_limit = check_memory_limit(options.memory_limit)
     port = resolve_port(options)
-    sink = rr.GrpcServerSink(options.bind, port, server_memory_limit=options.memory_limit)
-    return StartedServer(sink, options.bind, port, options.memory_limit)
+    # rerun joins "ip:port" as given: an IPv6 address needs its brackets.
+    host = f"[{options.bind}]" if _family(options.bind) == socket.AF_INET6 else options.bind
+    try:
+        sink = rr.GrpcServerSink(host, port, server_memory_limit=memory_limit)
+    except (RuntimeError, ValueError) as exc:
+        raise ServeError(f"cannot serve on {options.bind}:{port}: {exc}") from None
+    return StartedServer(sink, options.bind, port, memory_limit)
 
 
 def confirm_listening(server: StartedServer, file: Any = None) -> None:

@@ -21,6 +21,7 @@ from inseg_log.errors import ConfigError
 from inseg_log.replayer import viewer_blueprint as bp
 from inseg_log.replayer.viewer_serve import (
     ServeOptions,
+    check_memory_limit,
     exposure_warning,
     free_port,
     port_free,
@@ -193,3 +194,8 @@ def test_bind_and_port_defaults() -> None:
         resolve_port(ServeOptions(bind="localhost"))
     with pytest.raises(ConfigError):
         resolve_port(ServeOptions(port=70000))
+    for good in ("1GiB", "500MB", "25%", "2.5GB"):
+        assert check_memory_limit(good) == good
+    for bad in ("lots", "1 gigabyte", "-1GB", ""):
+        with pytest.raises(ConfigError):
+            check_memory_limit(bad)
