@@ -59,14 +59,34 @@ def test_invariant_to_rotation_and_translation(grid_center: str) -> None:
         )
 
 
-def test_projections_each_sum_to_one_and_scale_matters() -> None:
+def test_projections_each_sum_to_one_and_size_is_discarded() -> None:
     rng = np.random.default_rng(8)
     pts = _asymmetric_cloud(rng)
     desc = good_descriptor(pts)
     assert desc.shape == (75,) and desc.dtype == np.float32
     np.testing.assert_allclose(desc.reshape(3, 25).sum(axis=1), 1.0, rtol=1e-6)
-    # The absolute 2 cm margin makes GOOD scale-aware: a 10x smaller copy bins differently.
+    # The bins are relative to the segment's own extent: scaling the cloud and the margin
+    # together gives the same descriptor, so GOOD alone cannot tell a wall from a picture.
+    np.testing.assert_allclose(good_descriptor(pts * 5.0, margin=0.1), desc, atol=1e-6)
+    # Only the fixed 2 cm margin leaves a trace of the size.
     assert not np.allclose(good_descriptor(pts * 0.1), desc)
+
+
+def test_wall_and_picture_are_close_in_good_but_not_in_extent() -> None:
+    rng = np.random.default_rng(11)
+    wall = np.c_[rng.uniform(0, 3.0, 4000), rng.uniform(0, 2.0, 4000), np.zeros(4000)]
+    picture = np.c_[rng.uniform(0, 0.6, 600), rng.uniform(0, 0.4, 600), np.zeros(600)]
+    wall[:, 2] += rng.normal(0, 0.003, len(wall))
+    picture[:, 2] += rng.normal(0, 0.003, len(picture))
+    labels = np.r_[np.zeros(len(wall), int), np.ones(len(picture), int)]
+    batch = good_descriptors(np.r_[wall, picture], labels, n_labels=2)
+    good_distance = np.linalg.norm(batch.descriptors[0] - batch.descriptors[1])
+    assert good_distance < 0.15  # same shape, 5x apart in size
+    np.testing.assert_allclose(batch.extents[0, :2], [3.0, 2.0], rtol=0.05)
+    np.testing.assert_allclose(batch.extents[1, :2], [0.6, 0.4], rtol=0.05)
+    # The normal is the plane's (sign arbitrary) and the centroid the mean point.
+    np.testing.assert_allclose(np.abs(batch.normals[:, 2]), 1.0, atol=1e-3)
+    np.testing.assert_allclose(batch.centroids[1], picture.mean(axis=0), atol=1e-5)
 
 
 def test_batched_equals_single_and_flags_small_segments() -> None:

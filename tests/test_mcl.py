@@ -94,16 +94,18 @@ def test_ablation_modes_ignore_the_other_feature() -> None:
     entropy = rng.uniform(0, LOG9, size=f_cnn.shape[0])
     other_cnn = _unit(rng.normal(size=f_cnn.shape))
     other_geo = _unit(rng.uniform(size=f_geo.shape))
-    geo = segment_distances(f_cnn, f_geo, entropy, mode="geo_only")
-    np.testing.assert_array_equal(geo, segment_distances(other_cnn, f_geo, entropy, "geo_only"))
-    cnn = segment_distances(f_cnn, f_geo, entropy, mode="cnn_only")
-    np.testing.assert_array_equal(cnn, segment_distances(f_cnn, other_geo, entropy, "cnn_only"))
+    geo_only, cnn_only = MclConfig(mode="geo_only"), MclConfig(mode="cnn_only")
+    geo = segment_distances(f_cnn, f_geo, entropy, geo_only)
+    np.testing.assert_array_equal(geo, segment_distances(other_cnn, f_geo, entropy, geo_only))
+    cnn = segment_distances(f_cnn, f_geo, entropy, cnn_only)
+    np.testing.assert_array_equal(cnn, segment_distances(f_cnn, other_geo, entropy, cnn_only))
     a = cluster_segments(f_cnn, f_geo, entropy, MclConfig(mode="geo_only")).assignment
     b = cluster_segments(other_cnn, f_geo, entropy, MclConfig(mode="geo_only")).assignment
     np.testing.assert_array_equal(a, b)
     # Independent check of the formulas.
-    np.testing.assert_allclose(geo[0, 1], np.linalg.norm(f_geo[0] - f_geo[1]), rtol=1e-12)
-    np.testing.assert_allclose(cnn[2, 3], np.linalg.norm(f_cnn[2] - f_cnn[3]), rtol=1e-12)
+    sigma_geo, sigma_cnn = geo_only.geo_scale, cnn_only.cnn_scale
+    np.testing.assert_allclose(geo[0, 1], np.linalg.norm(f_geo[0] - f_geo[1]) / sigma_geo)
+    np.testing.assert_allclose(cnn[2, 3], np.linalg.norm(f_cnn[2] - f_cnn[3]) / sigma_cnn)
 
 
 def test_full_distance_matches_eq_11_and_entropy_weighting() -> None:
@@ -111,7 +113,8 @@ def test_full_distance_matches_eq_11_and_entropy_weighting() -> None:
     f_cnn = _unit(rng.normal(size=(4, 64)))
     f_geo = _unit(rng.uniform(size=(4, 75)))
     entropy = np.array([0.3, 1.1, LOG9, LOG9])
-    d = segment_distances(f_cnn, f_geo, entropy)
+    paper = MclConfig(weighting="features", cnn_scale=1, geo_scale=1, shape_weight=0, knn=None)
+    d = segment_distances(f_cnn, f_geo, entropy, paper)
     w = entropy / LOG9
     expected = np.linalg.norm((1 - w[0]) * f_cnn[0] - (1 - w[1]) * f_cnn[1]) + np.linalg.norm(
         w[0] * f_geo[0] - w[1] * f_geo[1]
@@ -121,9 +124,9 @@ def test_full_distance_matches_eq_11_and_entropy_weighting() -> None:
     np.testing.assert_allclose(d[2, 3], np.linalg.norm(f_geo[2] - f_geo[3]), rtol=1e-12)
     changed = f_cnn.copy()
     changed[2:] = _unit(rng.normal(size=(2, 64)))
-    assert segment_distances(changed, f_geo, entropy)[2, 3] == d[2, 3]
+    assert segment_distances(changed, f_geo, entropy, paper)[2, 3] == d[2, 3]
     np.testing.assert_allclose(entropy_weights(np.array([0.0, LOG9, 2 * LOG9])), [0, 1, 1])
-    s = similarity_matrix(f_cnn, f_geo, entropy)
+    s = similarity_matrix(f_cnn, f_geo, entropy, paper.model_copy(update={"eta": 6.0}))
     np.testing.assert_allclose(s[0, 1], np.exp(-6.0 * expected), rtol=1e-12)
     np.testing.assert_array_equal(np.diag(s), 1.0)
 

@@ -17,11 +17,15 @@ Steps (our paper's eqs. 4-5 are the LRF; the rest follows GOOD):
 4. Three orthographic projections, in GOOD's order: YoZ (along X), XoZ (along Y), XoY (along Z).
    Each plane is an ``n x n`` grid of side ``L = max(bbox extent in the LRF) + margin``
    (GOOD's ``largest_side``, margin 0.02 m in the reference code), the same ``L`` for all three
-   planes, so the descriptor is scale-aware: bin width is ``L / n``. Bins are addressed
-   ``floor((q + L/2 - c) / (L/n))`` with the grid centre ``c`` = 0 (the centroid, as in the
-   reference code) or the bounding-box centre (``grid_center="bbox"``). A point falling outside
-   the grid is dropped, as in the reference code. Bin layout within a projection is row-major
-   over (first plane axis, second plane axis): YoZ -> [y][z], XoZ -> [x][z], XoY -> [x][y].
+   planes: bin width is ``L / n``. The bins are therefore relative to the segment's own size
+   and the descriptor is *size-free*: a 3 x 2 m wall and a 0.6 x 0.4 m picture give nearly the
+   same histograms (the 2 cm margin is the only trace of the metric size). The metric extent is
+   returned beside the descriptor (:class:`GoodBatch`) for callers that want size as a cue.
+   Bins are addressed ``floor((q + L/2 - c) / (L/n))`` with the grid centre ``c`` = 0 (the
+   centroid, as in the reference code) or the bounding-box centre (``grid_center="bbox"``). A
+   point falling outside the grid is dropped, as in the reference code. Bin layout within a
+   projection is row-major over (first plane axis, second plane axis): YoZ -> [y][z],
+   XoZ -> [x][z], XoY -> [x][y].
    Each projection is normalised to sum to 1 over its in-grid points.
 5. Order of the projections: the first is the one with the largest Shannon entropy
    ``-sum h log2 h`` (first in GOOD's order on ties); the other two keep GOOD's order unless the
@@ -93,6 +97,15 @@ class GoodBatch(NamedTuple):
     """(n_labels, 3*bins*bins) float32; zero rows where ``valid`` is False."""
     valid: np.ndarray
     """(n_labels,) bool: the segment had >= min_points points and a non-empty grid."""
+    extents: np.ndarray
+    """(n_labels, 3) float32 bounding-box side lengths along the LRF axes X, Y, Z, metres (the
+    size GOOD's bins discard); zero rows where ``valid`` is False."""
+    normals: np.ndarray
+    """(n_labels, 3) float32 the LRF's Z axis (X x Y: the direction of least spread, a planar
+    segment's normal, sign arbitrary) in the input coordinates; zero where not valid."""
+    centroids: np.ndarray
+    """(n_labels, 3) float32 the centroid ``o`` of eq. 4 in the input coordinates, metres; zero
+    where not valid."""
 
 
 def _check_points(points: np.ndarray, name: str) -> np.ndarray:
@@ -319,8 +332,8 @@ def good_descriptors(
         grid_center: "centroid" (reference code) or "bbox".
 
     Returns:
-        :class:`GoodBatch` with ``descriptors`` (n_labels, 3*bins*bins) float32 and ``valid``
-        (n_labels,) bool.
+        :class:`GoodBatch` with ``descriptors`` (n_labels, 3*bins*bins) float32, ``valid``
+        (n_labels,) bool, and each segment's LRF extents, normal and centroid.
 
     Raises:
         ValueError: on mismatched shapes, non-finite vertices or labels outside [0, n_labels).
@@ -364,4 +377,8 @@ def good_descriptors(
     ordered = np.take_along_axis(hist, order[:, :, None], axis=1).reshape(n_labels, -1)
     out = np.zeros((n_labels, 3 * n * n), dtype=np.float32)
     out[valid] = ordered[valid]
-    return GoodBatch(out, valid)
+    keep = valid[:, None]
+    extents = np.where(keep, hi - lo, 0.0).astype(np.float32)
+    normals = np.where(keep, lrf[:, 2], 0.0).astype(np.float32)
+    centroids = np.where(keep, centroid, 0.0).astype(np.float32)
+    return GoodBatch(out, valid, extents, normals, centroids)

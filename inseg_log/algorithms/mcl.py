@@ -24,27 +24,86 @@ from typing import Literal
 import numba
 import numpy as np
 import scipy.sparse as sp
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 from scipy.sparse.csgraph import connected_components
 
 SimilarityMode = Literal["full", "geo_only", "cnn_only"]
 SelfLoop = Literal["one", "max", "keep"]
+Weighting = Literal["features", "distances"]
+#: Number of shape cues (inseg_log.algorithms.shape_cues.CUE_NAMES).
+N_SHAPE_CUES = 4
 
 
 class MclConfig(BaseModel):
-    """Similarity (eqs. 10-11) and Markov clustering parameters."""
+    """Similarity (eqs. 10-11) and Markov clustering parameters.
+
+    With ``weighting="features"``, ``cnn_scale = geo_scale = 1``, ``shape_weight = 0`` and no
+    sparsification this is the paper's eq. 11 exactly; the defaults differ where calibration on
+    training rooms showed the paper's constants collapse the graph (docs/results.md, "Discovery:
+    the affinity graph").
+    """
 
     model_config = ConfigDict(extra="forbid")
 
-    eta: float = Field(default=6.0, gt=0, description="eta of eq. 11: s = exp(-eta d).")
+    eta: float = Field(
+        default=1.5,
+        gt=0,
+        allow_inf_nan=False,
+        description="eta of eq. 11: s = exp(-eta d). The paper's 6.0 was for unscaled distances; "
+        "1.5 on the scaled terms (sigma_CNN, sigma_GEO) maximises (majority + one-to-one mean "
+        "IoU) / 2 on training rooms (synthetic seeds 20-23; docs/results.md).",
+    )
     mode: SimilarityMode = Field(
         default="full",
         description="'full' = entropy-weighted eq. 11; 'geo_only' d = ||f_GEO_i - f_GEO_j||; "
         "'cnn_only' d = ||f_CNN_i - f_CNN_j|| (the paper's ablation).",
     )
     n_trained_classes: int = Field(default=9, ge=2, description="N of eq. 10 (w = e / log N).")
+    weighting: Weighting = Field(
+        default="distances",
+        description="How eq. 10's weights enter d in 'full' mode: 'features' = eq. 11 as "
+        "printed, ||(1-w_i) f_i - (1-w_j) f_j|| + ||w_i g_i - w_j g_j||; 'distances' = the same "
+        "blend applied to the distances with the pair's mean weight w = (w_i + w_j) / 2, "
+        "(1-w) ||f_i - f_j|| + w ||g_i - g_j||, which equals eq. 11 when w_i = w_j and does not "
+        "turn an entropy difference into a geometric distance when they differ (chosen on "
+        "training rooms: one-to-one mean IoU 53.1 against 43.5 for 'features').",
+    )
+    cnn_scale: float = Field(
+        default=0.31,
+        gt=0,
+        allow_inf_nan=False,
+        description="sigma_CNN: the CNN term of d is divided by it (1 = the paper). 0.31 is the "
+        "median ||f_CNN_i - f_CNN_j|| over all segment pairs of training rooms (seeds 20-23), "
+        "a label-free statistic, so one eta suits every mode.",
+    )
+    geo_scale: float = Field(
+        default=0.37,
+        gt=0,
+        allow_inf_nan=False,
+        description="sigma_GEO: the GOOD term of d is divided by it (1 = the paper). 0.37 is the "
+        "median ||f_GEO_i - f_GEO_j|| over all segment pairs of training rooms (seeds 20-23).",
+    )
+    shape_weight: float = Field(
+        default=1.0,
+        ge=0,
+        allow_inf_nan=False,
+        description="Weight of the metric shape cues (size, verticality, height; "
+        "inseg_log.algorithms.shape_cues) added to the geometric term; 0 = GOOD only (the paper). "
+        "1.0 chosen on training rooms (0.5: one-to-one 53.6 but majority 71.8).",
+    )
+    shape_scales: tuple[float, float, float, float] = Field(
+        default=(0.6, 0.6, 0.5, 0.5),
+        description="Per-cue scales of the shape term (ln m, ln m, |cos|, m): the cue difference "
+        "that counts as one unit of distance. Extents and height: the median absolute "
+        "difference over segment pairs of training rooms (0.58, 0.57, 0.51); verticality: half "
+        "its range (its median difference is ~0, most segments being walls).",
+    )
     knn: int | None = Field(
-        default=None, ge=1, description="Keep each node's k most similar neighbours (symmetrised)."
+        default=10,
+        ge=1,
+        description="Keep each node's k most similar neighbours (symmetrised); None = the dense "
+        "graph of the paper. 10: as accurate as dense on training rooms and what makes "
+        "clustering O(L k) rather than O(L^2) per MCL iteration (sparse MCL).",
     )
     similarity_threshold: float = Field(
         default=0.0, ge=0, lt=1, description="Drop similarities below this value."
@@ -54,15 +113,21 @@ class MclConfig(BaseModel):
         description="Diagonal before MCL: 'one' (= s(i, i) of eq. 11), 'max' (max of the "
         "column's other entries, van Dongen's default) or 'keep' (as given).",
     )
-    expansion: int = Field(default=2, ge=2, description="Matrix power of the expansion step.")
-    inflation: float = Field(default=2.0, gt=1, description="Hadamard power of the inflation.")
+    expansion: int = Field(default=2, ge=2, le=4, description="Matrix power of the expansion step.")
+    inflation: float = Field(
+        default=1.6,
+        gt=1,
+        le=10,
+        description="Hadamard power of the inflation (van Dongen's default 2.0; 1.6 chosen on "
+        "training rooms with the kNN graph: fewer, larger clusters).",
+    )
     prune_threshold: float = Field(
         default=1e-5, ge=0, lt=1, description="Entries below this (after inflation) become 0."
     )
     prune_top_k: int | None = Field(
         default=None, ge=1, description="Also keep only the k largest entries of each column."
     )
-    max_iter: int = Field(default=100, ge=1, description="Iteration cap.")
+    max_iter: int = Field(default=100, ge=1, le=10000, description="Iteration cap.")
     tol: float = Field(default=1e-9, gt=0, description="Converged when max |M' - M| < tol.")
     attractor_tol: float = Field(
         default=1e-6, gt=0, description="A row is an attractor when its diagonal exceeds this."
@@ -70,6 +135,13 @@ class MclConfig(BaseModel):
     assignment_tol: float = Field(
         default=1e-9, ge=0, description="Attractor values within this of the max are ties."
     )
+
+    @field_validator("shape_scales")
+    @classmethod
+    def _positive_scales(cls, value: tuple[float, ...]) -> tuple[float, ...]:
+        if not all(np.isfinite(v) and v > 0 for v in value):
+            raise ValueError("every shape scale must be finite and > 0")
+        return value
 
 
 @dataclass(frozen=True)
@@ -92,25 +164,9 @@ def entropy_weights(entropy: np.ndarray, n_trained_classes: int = 9) -> np.ndarr
     return np.clip(e / np.log(n_trained_classes), 0.0, 1.0)
 
 
-def segment_distances(
-    f_cnn: np.ndarray,
-    f_geo: np.ndarray,
-    entropy: np.ndarray,
-    mode: SimilarityMode = "full",
-    n_trained_classes: int = 9,
-) -> np.ndarray:
-    """Pairwise segment distances d(i, j) of eq. 11 (or an ablation mode).
-
-    Args:
-        f_cnn: (L, S) deep features (L2-normalised means from the feature store).
-        f_geo: (L, G) GOOD features (L2-normalised means).
-        entropy: (L,) mean entropy in nats.
-        mode: "full" (eq. 11), "geo_only" or "cnn_only".
-        n_trained_classes: N of eq. 10.
-
-    Returns:
-        (L, L) float64 symmetric distances with a zero diagonal.
-    """
+def _check_features(
+    f_cnn: np.ndarray, f_geo: np.ndarray, entropy: np.ndarray, shape: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     cnn = np.asarray(f_cnn, dtype=np.float64)
     geo = np.asarray(f_geo, dtype=np.float64)
     n = cnn.shape[0]
@@ -121,39 +177,293 @@ def segment_distances(
         )
     if not (np.isfinite(cnn).all() and np.isfinite(geo).all()):
         raise ValueError("features contain non-finite values")
-    if mode == "cnn_only":
-        return _pairwise_distances(cnn)
-    if mode == "geo_only":
-        return _pairwise_distances(geo)
-    w = entropy_weights(entropy, n_trained_classes)[:, None]
-    a, b = (1.0 - w) * cnn, w * geo
-    return _pairwise_distances(a) + _pairwise_distances(b)
+    cues = None
+    if shape is not None:
+        cues = np.asarray(shape, dtype=np.float64)
+        if cues.shape != (n, N_SHAPE_CUES) or not np.isfinite(cues).all():
+            raise ValueError(f"shape must be finite (L, {N_SHAPE_CUES}), got {cues.shape}")
+    return cnn, geo, cues
+
+
+def term_distances(
+    f_cnn: np.ndarray,
+    f_geo: np.ndarray,
+    entropy: np.ndarray,
+    config: MclConfig | None = None,
+    shape: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
+    """The terms that make up d(i, j), each (L, L) float64 symmetric with a zero diagonal.
+
+    ``cnn`` = ||f_CNN_i - f_CNN_j|| / sigma_CNN, ``geo`` = ||f_GEO_i - f_GEO_j|| / sigma_GEO,
+    ``shape`` = shape_weight ||(x_i - x_j) / shape_scales|| (only with ``shape`` given and a
+    positive weight), and the weights ``w`` (L,) of eq. 10. :func:`segment_distances` combines
+    them according to the mode and the weighting.
+    """
+    config = config or MclConfig()
+    cnn, geo, cues = _check_features(f_cnn, f_geo, entropy, shape)
+    terms = {
+        "cnn": _pairwise_distances(cnn) / config.cnn_scale,
+        "geo": _pairwise_distances(geo) / config.geo_scale,
+    }
+    if cues is not None and config.shape_weight > 0:
+        scaled = cues / np.asarray(config.shape_scales)
+        terms["shape"] = config.shape_weight * _pairwise_distances(scaled)
+    return terms
+
+
+def segment_distances(
+    f_cnn: np.ndarray,
+    f_geo: np.ndarray,
+    entropy: np.ndarray,
+    config: MclConfig | None = None,
+    shape: np.ndarray | None = None,
+) -> np.ndarray:
+    """Pairwise segment distances d(i, j) of eq. 11 (or an ablation mode).
+
+    Args:
+        f_cnn: (L, S) deep features (L2-normalised means from the feature store).
+        f_geo: (L, G) GOOD features (L2-normalised means).
+        entropy: (L,) mean entropy in nats.
+        config: mode, weighting, per-term scales and the shape weight.
+        shape: (L, 4) mean shape cues (or None: GOOD is the whole geometric term).
+
+    Returns:
+        (L, L) float64 symmetric distances with a zero diagonal.
+    """
+    inputs = DistanceInputs.build(f_cnn, f_geo, entropy, config or MclConfig(), shape)
+    return inputs.rows(np.arange(inputs.n))
+
+
+@dataclass(frozen=True)
+class DistanceInputs:
+    """Per-segment arrays from which every d(i, j) is computed entry by entry.
+
+    Each entry depends only on rows i and j and is summed in a fixed order (:func:`_distance_rows`),
+    so any subset of rows computed later equals the same rows of the full matrix bit for bit;
+    :class:`DistanceCache` relies on that.
+    """
+
+    a: np.ndarray  # (L, S) CNN features (scaled by 1 - w in eq. 11's feature weighting)
+    b: np.ndarray  # (L, G) GOOD features (scaled by w likewise)
+    c: np.ndarray  # (L, 4) shape cues / shape_scales (scaled by w likewise), or (L, 0)
+    w: np.ndarray  # (L,) eq. 10 weights
+    coef: np.ndarray  # (3,) 1/sigma_CNN, 1/sigma_GEO, shape weight; 0 = term unused
+    blend: bool  # d = (1 - w_ij) CNN + w_ij GEO with w_ij = (w_i + w_j) / 2, else the sum
+
+    @property
+    def n(self) -> int:
+        return self.a.shape[0]
+
+    @classmethod
+    def build(
+        cls,
+        f_cnn: np.ndarray,
+        f_geo: np.ndarray,
+        entropy: np.ndarray,
+        config: MclConfig,
+        shape: np.ndarray | None = None,
+    ) -> DistanceInputs:
+        cnn, geo, cues = _check_features(f_cnn, f_geo, entropy, shape)
+        w = entropy_weights(entropy, config.n_trained_classes)
+        use_shape = cues is not None and config.shape_weight > 0 and config.mode != "cnn_only"
+        c = cues / np.asarray(config.shape_scales) if use_shape else np.zeros((cnn.shape[0], 0))
+        coef = np.array(
+            [
+                0.0 if config.mode == "geo_only" else 1.0 / config.cnn_scale,
+                0.0 if config.mode == "cnn_only" else 1.0 / config.geo_scale,
+                config.shape_weight if use_shape else 0.0,
+            ]
+        )
+        blend = config.mode == "full" and config.weighting == "distances"
+        if config.mode == "full" and config.weighting == "features":
+            cnn, geo, c = (1.0 - w)[:, None] * cnn, w[:, None] * geo, w[:, None] * c
+        return cls(
+            np.ascontiguousarray(cnn), np.ascontiguousarray(geo), np.ascontiguousarray(c), w,
+            coef, blend,
+        )  # fmt: skip
+
+    def rows(self, rows: np.ndarray) -> np.ndarray:
+        """(len(rows), L) float64 distances of the given rows to every segment."""
+        return _distance_rows(
+            self.a, self.b, self.c, self.w, np.asarray(rows, np.int64), self.coef, self.blend
+        )
+
+
+@numba.njit(cache=True, nogil=True)
+def _squared_rows(a: np.ndarray, at: np.ndarray, i: int, acc: np.ndarray) -> None:
+    """acc[j] = sum_k (a[i, k] - a[j, k])^2, k ascending (``at`` = a.T contiguous)."""
+    acc[:] = 0.0
+    for k in range(a.shape[1]):
+        aik = a[i, k]
+        col = at[k]
+        for j in range(acc.shape[0]):
+            diff = aik - col[j]
+            acc[j] += diff * diff
+
+
+@numba.njit(cache=True, nogil=True)
+def _distance_rows(a, b, c, w, rows, coef, blend):
+    """Distances of ``rows`` to all segments from :class:`DistanceInputs` arrays -> (R, L)."""
+    n = a.shape[0]
+    at = np.ascontiguousarray(a.T)
+    bt = np.ascontiguousarray(b.T)
+    ct = np.ascontiguousarray(c.T)
+    out = np.zeros((rows.shape[0], n))
+    acc = np.empty(n)
+    for r in range(rows.shape[0]):
+        i = rows[r]
+        geo_part = np.zeros(n)
+        if coef[1] > 0.0:
+            _squared_rows(b, bt, i, acc)
+            for j in range(n):
+                geo_part[j] = np.sqrt(acc[j]) * coef[1]
+        if coef[2] > 0.0:
+            _squared_rows(c, ct, i, acc)
+            for j in range(n):
+                geo_part[j] += np.sqrt(acc[j]) * coef[2]
+        row = out[r]
+        if coef[0] > 0.0:
+            _squared_rows(a, at, i, acc)
+            for j in range(n):
+                cnn_part = np.sqrt(acc[j]) * coef[0]
+                if blend:
+                    pair_w = (w[i] + w[j]) / 2.0
+                    row[j] = (1.0 - pair_w) * cnn_part + pair_w * geo_part[j]
+                else:
+                    row[j] = cnn_part + geo_part[j]
+        else:
+            row[:] = geo_part
+        row[i] = 0.0
+    return out
 
 
 def similarity_matrix(
-    f_cnn: np.ndarray, f_geo: np.ndarray, entropy: np.ndarray, config: MclConfig | None = None
+    f_cnn: np.ndarray,
+    f_geo: np.ndarray,
+    entropy: np.ndarray,
+    config: MclConfig | None = None,
+    shape: np.ndarray | None = None,
 ) -> np.ndarray:
     """Eq. 11 similarities s = exp(-eta d), with the optional kNN / threshold sparsification.
 
     Arguments as :func:`segment_distances`. Returns (L, L) float64, symmetric, diagonal 1.
     """
     config = config or MclConfig()
-    d = segment_distances(f_cnn, f_geo, entropy, config.mode, config.n_trained_classes)
-    s = np.exp(-config.eta * d)
-    if config.similarity_threshold > 0:
-        s[s < config.similarity_threshold] = 0.0
-    if config.knn is not None and config.knn < s.shape[0] - 1:
-        # Rank neighbours by similarity, ties by index (stable sort), self excluded.
-        off = s.copy()
-        np.fill_diagonal(off, -1.0)
-        order = np.argsort(-off, axis=1, kind="stable")[:, : config.knn]
-        keep = np.zeros_like(s, dtype=bool)
-        np.put_along_axis(keep, order, True, axis=1)
-        keep |= keep.T
-        np.fill_diagonal(keep, True)
-        s = np.where(keep, s, 0.0)
-    np.fill_diagonal(s, 1.0)
-    return s
+    d = segment_distances(f_cnn, f_geo, entropy, config, shape)
+    return similarity_graph(d, config).toarray()
+
+
+def similarity_graph(d: np.ndarray, config: MclConfig) -> sp.csr_matrix:
+    """The sparse affinity graph of (L, L) distances: s = exp(-eta d) on each node's ``knn``
+    nearest neighbours (symmetrised: an edge when either end has the other among its k; ties
+    go to the lower index), entries below ``similarity_threshold`` dropped, diagonal 1.
+    Without ``knn`` every pair is an edge.
+    """
+    n = d.shape[0]
+    if config.knn is not None and config.knn < n - 1:
+        nearest = _knn_lists(np.ascontiguousarray(d), config.knn)
+        rows = np.repeat(np.arange(n), config.knn)
+        edges = sp.csr_matrix((np.ones(rows.size), (rows, nearest.ravel())), shape=(n, n))
+        edges = (edges + edges.T).tocsr()
+        edges.sort_indices()
+        i = np.repeat(np.arange(n), np.diff(edges.indptr))
+        j = edges.indices
+        values = np.exp(-config.eta * d[i, j])
+    else:
+        i, j = np.nonzero(~np.eye(n, dtype=bool))
+        values = np.exp(-config.eta * d[i, j])
+    keep = values >= config.similarity_threshold if config.similarity_threshold > 0 else None
+    if keep is not None:
+        i, j, values = i[keep], j[keep], values[keep]
+    diag = np.arange(n)
+    graph = sp.csr_matrix(
+        (np.r_[values, np.ones(n)], (np.r_[i, diag], np.r_[j, diag])), shape=(n, n)
+    )
+    graph.sort_indices()
+    return graph
+
+
+@numba.njit(cache=True, nogil=True)
+def _knn_lists(d: np.ndarray, k: int) -> np.ndarray:
+    """(n, k) indices of each row's k smallest off-diagonal distances, ascending (ties: the
+    lower index first)."""
+    n = d.shape[0]
+    out = np.empty((n, k), dtype=np.int64)
+    best = np.empty(k)
+    for i in range(n):
+        count = 0
+        for j in range(n):
+            if j == i:
+                continue
+            v = d[i, j]
+            if count == k and v >= best[k - 1]:
+                continue
+            p = count if count < k else k - 1
+            while p > 0 and best[p - 1] > v:
+                if p < k:
+                    best[p] = best[p - 1]
+                    out[i, p] = out[i, p - 1]
+                p -= 1
+            best[p] = v
+            out[i, p] = j
+            if count < k:
+                count += 1
+    return out
+
+
+class DistanceCache:
+    """The last frame's distance matrix, so that only segments whose inputs changed are
+    recomputed (a frame updates the segments it sees, a few percent of a large map).
+
+    Derived state: it is not snapshotted; an empty cache computes everything, and because each
+    entry depends only on its two rows (:class:`DistanceInputs`) the result is the same bit for
+    bit either way.
+    """
+
+    def __init__(self) -> None:
+        self._labels: np.ndarray | None = None
+        self._inputs: DistanceInputs | None = None
+        self._d: np.ndarray | None = None
+        self.recomputed_rows = 0
+
+    def distances(self, labels: np.ndarray, inputs: DistanceInputs) -> np.ndarray:
+        """(L, L) distances of ``inputs`` whose rows belong to (L,) unique ``labels``."""
+        labels = np.asarray(labels, dtype=np.int64)
+        old = self._inputs
+        changed = np.arange(labels.size)
+        d = None
+        if (
+            old is not None
+            and self._labels is not None
+            and self._d is not None
+            and old.blend == inputs.blend
+            and np.array_equal(old.coef, inputs.coef)
+            and old.a.shape[1:] == inputs.a.shape[1:]
+            and old.b.shape[1:] == inputs.b.shape[1:]
+            and old.c.shape[1:] == inputs.c.shape[1:]
+        ):
+            _, new_pos, old_pos = np.intersect1d(labels, self._labels, return_indices=True)
+            same = (
+                (inputs.w[new_pos] == old.w[old_pos])
+                & np.all(inputs.a[new_pos] == old.a[old_pos], axis=1)
+                & np.all(inputs.b[new_pos] == old.b[old_pos], axis=1)
+                & np.all(inputs.c[new_pos] == old.c[old_pos], axis=1)
+            )
+            keep_new, keep_old = new_pos[same], old_pos[same]
+            d = np.empty((labels.size, labels.size))
+            d[np.ix_(keep_new, keep_new)] = self._d[np.ix_(keep_old, keep_old)]
+            mask = np.ones(labels.size, dtype=bool)
+            mask[keep_new] = False
+            changed = np.flatnonzero(mask)
+        rows = inputs.rows(changed)
+        if d is None:
+            d = rows
+        else:
+            d[changed, :] = rows
+            d[:, changed] = rows.T
+        self._labels, self._inputs, self._d = labels.copy(), inputs, d
+        self.recomputed_rows = int(changed.size)
+        return d
 
 
 # MCL runs on T = M^T (C order), so each column of the column-stochastic M is a contiguous row.
@@ -319,6 +629,223 @@ def _mcl_step(a, a_idx, a_count, t, t_idx, t_count, inflation, threshold):
     return out, out_idx, out_count, delta
 
 
+# -- sparse MCL: T = M^T in CSR form (row i of T = column i of M, column indices ascending) --
+
+
+@numba.njit(cache=True, nogil=True)
+def _csr_from_dense(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """CSR arrays (indptr, indices, data) of the non-zeros of a dense (n, n) matrix."""
+    n = t.shape[0]
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    for i in range(n):
+        c = 0
+        for j in range(n):
+            if t[i, j] != 0.0:
+                c += 1
+        indptr[i + 1] = indptr[i] + c
+    indices = np.empty(indptr[n], dtype=np.int64)
+    data = np.empty(indptr[n])
+    for i in range(n):
+        p = indptr[i]
+        for j in range(n):
+            if t[i, j] != 0.0:
+                indices[p] = j
+                data[p] = t[i, j]
+                p += 1
+    return indptr, indices, data
+
+
+@numba.njit(cache=True, nogil=True)
+def _sparse_mcl_step(indptr, indices, data, inflation, threshold, top_k):
+    """One MCL iteration on CSR T: expansion T @ T, inflation, pruning (entries below
+    ``threshold`` of the row total, never the row maximum; then all but the ``top_k`` largest
+    when ``top_k`` > 0, ties to the lower index), renormalisation.
+
+    Each entry's expansion sum runs over k ascending, and totals over j ascending, so the result
+    is a function of the matrix alone. Returns the new CSR arrays and max |T' - T|.
+    """
+    n = indptr.shape[0] - 1
+    bound = 0
+    for i in range(n):
+        for p in range(indptr[i], indptr[i + 1]):
+            k = indices[p]
+            bound += indptr[k + 1] - indptr[k]
+    out_ptr = np.zeros(n + 1, dtype=np.int64)
+    out_idx = np.empty(bound, dtype=np.int64)
+    out_val = np.empty(bound)
+    acc = np.zeros(n)
+    old = np.zeros(n)
+    mark = np.full(n, -1, dtype=np.int64)
+    touched = np.empty(n, dtype=np.int64)
+    square = inflation == 2.0
+    delta = 0.0
+    pos = 0
+    for i in range(n):
+        n_touched = 0
+        for p in range(indptr[i], indptr[i + 1]):
+            k = indices[p]
+            tik = data[p]
+            for q in range(indptr[k], indptr[k + 1]):
+                j = indices[q]
+                if mark[j] != i:
+                    mark[j] = i
+                    acc[j] = 0.0
+                    touched[n_touched] = j
+                    n_touched += 1
+                acc[j] += tik * data[q]
+        cols = np.sort(touched[:n_touched])
+        total = 0.0
+        peak = 0.0
+        for c in range(n_touched):
+            j = cols[c]
+            v = acc[j] * acc[j] if square else acc[j] ** inflation
+            acc[j] = v
+            total += v
+            peak = max(peak, v)
+        cut = threshold * total
+        kept_n = 0
+        for c in range(n_touched):
+            j = cols[c]
+            if acc[j] < cut and acc[j] < peak:
+                acc[j] = 0.0
+            else:
+                cols[kept_n] = j
+                kept_n += 1
+        if top_k > 0 and kept_n > top_k:
+            values = np.empty(kept_n)
+            for c in range(kept_n):
+                values[c] = -acc[cols[c]]
+            order = np.argsort(values, kind="mergesort")  # stable: ties keep the lower index
+            keep = np.zeros(kept_n, dtype=np.bool_)
+            for c in range(top_k):
+                keep[order[c]] = True
+            m = 0
+            for c in range(kept_n):
+                if keep[c]:
+                    cols[m] = cols[c]
+                    m += 1
+                else:
+                    acc[cols[c]] = 0.0
+            kept_n = m
+        kept = 0.0
+        for c in range(kept_n):
+            kept += acc[cols[c]]
+        for p in range(indptr[i], indptr[i + 1]):
+            old[indices[p]] = data[p]
+        for c in range(kept_n):
+            j = cols[c]
+            v = acc[j] / kept if kept > 0.0 else 0.0
+            if v != 0.0:
+                out_idx[pos] = j
+                out_val[pos] = v
+                pos += 1
+            delta = max(delta, abs(v - old[j]))
+            old[j] = -1.0  # seen
+        for p in range(indptr[i], indptr[i + 1]):
+            j = indices[p]
+            if old[j] >= 0.0:  # an old entry the new row no longer has
+                delta = max(delta, data[p])
+            old[j] = 0.0
+        for c in range(kept_n):
+            old[cols[c]] = 0.0
+        out_ptr[i + 1] = pos
+    return out_ptr, out_idx[:pos].copy(), out_val[:pos].copy(), delta
+
+
+@numba.njit(cache=True, nogil=True)
+def _sparse_targets(indptr, indices, data, attractor_tol, assignment_tol):
+    """Per node (row of T): the attractor it joins (see :func:`_clusters_from_attractors`)."""
+    n = indptr.shape[0] - 1
+    attractor = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        for p in range(indptr[i], indptr[i + 1]):
+            if indices[p] == i and data[p] > attractor_tol:
+                attractor[i] = True
+    any_attractor = attractor.any()
+    target = np.zeros(n, dtype=np.int64)
+    for i in range(n):
+        best = 0.0
+        for p in range(indptr[i], indptr[i + 1]):
+            if (not any_attractor) or attractor[indices[p]]:
+                best = max(best, data[p])
+        use_all = best <= 0.0  # no attractor reaches the node: its own row decides
+        if use_all:
+            for p in range(indptr[i], indptr[i + 1]):
+                best = max(best, data[p])
+        target[i] = i
+        for p in range(indptr[i], indptr[i + 1]):
+            eligible = use_all or (not any_attractor) or attractor[indices[p]]
+            if eligible and data[p] >= best - assignment_tol:
+                target[i] = indices[p]
+                break
+    return target
+
+
+def markov_cluster_sparse(similarity: sp.csr_matrix | np.ndarray, config: MclConfig) -> MclResult:
+    """:func:`markov_cluster` on a sparse graph, in CSR form throughout (cost ~ non-zeros).
+
+    Same expansion (2 only), inflation, pruning, convergence and attractor rules; ``prune_top_k``
+    is applied inside each iteration. Used by :func:`cluster_segments` when the graph is
+    sparsified (``knn``), where it is what keeps clustering fast at 1000 segments.
+    """
+    if config.expansion != 2:
+        raise ValueError("the sparse MCL implements expansion 2 only")
+    if sp.issparse(similarity):
+        s = sp.csr_matrix(similarity, dtype=np.float64, copy=True)
+    else:
+        s = sp.csr_matrix(np.asarray(similarity, dtype=np.float64))
+    n = s.shape[0]
+    if s.ndim != 2 or s.shape[0] != s.shape[1]:
+        raise ValueError(f"similarity must be square (L, L), got {s.shape}")
+    if n == 0:
+        return MclResult(np.zeros(0, dtype=np.int64), 0, 0, True)
+    if not np.isfinite(s.data).all() or (s.data.size and s.data.min() < 0):
+        raise ValueError("similarity must be finite and non-negative")
+    t = s.T.tocsr()
+    t.setdiag(_self_loops(t, config))
+    t.eliminate_zeros()
+    t.sort_indices()
+    totals = np.asarray(t.sum(axis=1)).ravel()
+    t = sp.diags(np.where(totals > 0, 1.0 / np.where(totals > 0, totals, 1.0), 0.0)) @ t
+    t = t.tocsr()
+    t.sort_indices()
+    indptr, indices, data = t.indptr.astype(np.int64), t.indices.astype(np.int64), t.data
+    converged, n_iter = False, 0
+    top_k = config.prune_top_k if config.prune_top_k is not None else 0
+    for n_iter in range(1, config.max_iter + 1):  # noqa: B007 (reported after the loop)
+        indptr, indices, data, delta = _sparse_mcl_step(
+            indptr, indices, data, config.inflation, config.prune_threshold, top_k
+        )
+        if delta < config.tol:
+            converged = True
+            break
+    target = _sparse_targets(indptr, indices, data, config.attractor_tol, config.assignment_tol)
+    return MclResult(*_components(target), n_iter, converged)
+
+
+def _self_loops(t: sp.csr_matrix, config: MclConfig) -> np.ndarray:
+    """Diagonal values per ``config.self_loop`` for the sparse path."""
+    diag = t.diagonal()
+    if config.self_loop == "one":
+        return np.ones(t.shape[0])
+    if config.self_loop == "max":
+        off = t - sp.diags(diag)
+        loops = off.max(axis=1).toarray().ravel()
+        return np.where(loops > 0, loops, 1.0)
+    return diag
+
+
+def _components(target: np.ndarray) -> tuple[np.ndarray, int]:
+    """Clusters as connected components of node -> target, numbered by smallest member."""
+    n = target.shape[0]
+    graph = sp.csr_matrix((np.ones(n), (np.arange(n), target)), shape=(n, n))
+    n_clusters, component = connected_components(graph, directed=False)
+    _, first = np.unique(component, return_index=True)
+    rank = np.empty(n_clusters, dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(n_clusters)
+    return rank[component], int(n_clusters)
+
+
 def _keep_top_k(t: np.ndarray, k: int) -> np.ndarray:
     """Zero all but the k largest entries of each row of T (ties: lower index kept)."""
     order = np.argsort(-t, axis=1, kind="stable")
@@ -412,11 +939,32 @@ def markov_cluster(similarity: np.ndarray, config: MclConfig | None = None) -> M
 
 
 def cluster_segments(
-    f_cnn: np.ndarray, f_geo: np.ndarray, entropy: np.ndarray, config: MclConfig | None = None
+    f_cnn: np.ndarray,
+    f_geo: np.ndarray,
+    entropy: np.ndarray,
+    config: MclConfig | None = None,
+    shape: np.ndarray | None = None,
+    cache: DistanceCache | None = None,
+    labels: np.ndarray | None = None,
 ) -> MclResult:
-    """Eqs. 10-11 similarities followed by :func:`markov_cluster`; rows are segments."""
+    """Eqs. 10-11 similarities followed by Markov clustering; rows are segments.
+
+    With ``cache`` (and the rows' ``labels``) only changed rows of d are recomputed. A kNN graph
+    is clustered by :func:`markov_cluster_sparse`, a dense one by :func:`markov_cluster`; both
+    give the same clusters on the same graph.
+    """
     config = config or MclConfig()
-    return markov_cluster(similarity_matrix(f_cnn, f_geo, entropy, config), config)
+    inputs = DistanceInputs.build(f_cnn, f_geo, entropy, config, shape)
+    if cache is not None:
+        if labels is None:
+            raise ValueError("a distance cache needs the segments' labels")
+        d = cache.distances(labels, inputs)
+    else:
+        d = inputs.rows(np.arange(inputs.n))
+    graph = similarity_graph(d, config)
+    if config.knn is not None and config.expansion == 2:
+        return markov_cluster_sparse(graph, config)
+    return markov_cluster(graph.toarray(), config)
 
 
 class ClusterTracker:

@@ -9,7 +9,13 @@ from typing import Any
 import numpy as np
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 
-from inseg_log.algorithms.mcl import ClusterTracker, MclConfig, cluster_image, cluster_segments
+from inseg_log.algorithms.mcl import (
+    ClusterTracker,
+    DistanceCache,
+    MclConfig,
+    cluster_image,
+    cluster_segments,
+)
 from inseg_log.arrays import header, pack_array, pack_image, unpack_array, unpack_image
 from inseg_log.schemas.inseg.v1.learning_pb2 import ClusterAssignments
 from inseg_log.stage import Channel, FrameContext, Stage
@@ -36,15 +42,20 @@ class ClusterStage(Stage):
     def __init__(self, config: MclConfig, run: Any) -> None:
         super().__init__(config, run)
         self.tracker = ClusterTracker()
+        self.distances = DistanceCache()  # derived: rows of unchanged segments are reused
 
     def step(self, frame: FrameContext, inputs: Mapping[str, Any]) -> dict[str, Any]:
         features = inputs[SEGMENTS]
         labels = unpack_array(features.labels).astype(np.int64)
+        shape = unpack_array(features.shape) if features.HasField("shape") else None
         result = cluster_segments(
             unpack_array(features.cnn),
             unpack_array(features.geo),
             unpack_array(features.entropy),
             self.config,
+            shape if shape is not None and shape.shape[0] == labels.size else None,
+            cache=self.distances,
+            labels=labels,
         )
         ids = self.tracker.update(labels, result.assignment)
         image = cluster_image(unpack_image(inputs[RENDERED]).astype(np.int64), labels, ids)
@@ -66,3 +77,4 @@ class ClusterStage(Stage):
 
     def restore(self, state: Mapping[str, np.ndarray]) -> None:
         self.tracker.restore(dict(state))
+        self.distances = DistanceCache()

@@ -13,13 +13,21 @@ from typing import Any
 
 import numpy as np
 
-from inseg_log.algorithms.features import FeatureConfig, SegmentFeatures
+from inseg_log.algorithms.features import (
+    FeatureConfig,
+    FrameFeatureStats,
+    SegmentFeatures,
+    SegmentTable,
+)
+from inseg_log.algorithms.shape_cues import CUE_NAMES, reference_frame, shape_cues
 from inseg_log.arrays import header, pack_array, unpack_array, unpack_image
+from inseg_log.camera import pose_matrix
 from inseg_log.schemas.inseg.v1.learning_pb2 import SegmentFeatures as SegmentFeaturesMsg
 from inseg_log.stage import Channel, FrameContext, Stage
 from inseg_log.stages.entropy import IMAGE as ENTROPY
 from inseg_log.stages.good import DESCRIPTORS
 from inseg_log.stages.segmap import LABELS, RENDERED
+from inseg_log.stages.slam import POSE
 from inseg_log.stages.unet import OUTPUTS
 
 SEGMENTS = "/features/segments"
@@ -29,7 +37,7 @@ class FeatureUpdateStage(Stage):
     name = "features"
     summary = "incremental per-segment CNN, GOOD and entropy means (eqs. 6-9)"
     config_model = FeatureConfig
-    inputs = (RENDERED, LABELS, OUTPUTS, ENTROPY, DESCRIPTORS)
+    inputs = (RENDERED, LABELS, OUTPUTS, ENTROPY, DESCRIPTORS, POSE)
     outputs = (
         Channel(
             SEGMENTS,
@@ -44,11 +52,18 @@ class FeatureUpdateStage(Stage):
         super().__init__(config, run)
         self.store = SegmentFeatures(config)
         self.probs = SegmentFeatures(FeatureConfig(cnn_dim=_N_CLASSES, geo_dim=1))
+        # Shape cues (inseg_log.algorithms.shape_cues) averaged like f_GEO, in the geo columns.
+        self.shape = SegmentFeatures(FeatureConfig(cnn_dim=1, geo_dim=len(CUE_NAMES)))
+        self.reference: np.ndarray | None = None  # first camera's up and position (2, 3)
+
+    @property
+    def _stores(self) -> tuple[SegmentFeatures, ...]:
+        return (self.store, self.probs, self.shape)
 
     def step(self, frame: FrameContext, inputs: Mapping[str, Any]) -> dict[str, Any]:
         labels_msg = inputs[LABELS]
         for merge in labels_msg.merges:
-            for store in (self.store, self.probs):
+            for store in self._stores:
                 store.merge(int(merge.absorbed), int(merge.survivor))
         rendered = unpack_image(inputs[RENDERED]).astype(np.int64)
         net = inputs[OUTPUTS]
@@ -73,13 +88,15 @@ class FeatureUpdateStage(Stage):
         prob_stats = self.probs.update(
             rendered, probs, entropy, np.zeros((n, 1), np.float32), np.zeros(n, bool)
         )
+        self._update_shape(geo_msg, geo_labels, pose_matrix(inputs[POSE]))
         live = set(unpack_array(labels_msg.labels).tolist())
-        for store in (self.store, self.probs):
+        for store in self._stores:
             for label in store.table().labels.tolist():
                 if label not in live:
                     store.remove(int(label))
         table = self.store.table()
         mean_probs = self.probs.table().cnn_mean
+        shape = _rows_of(self.shape.table(), table.labels)
         n_elements = int(labels_msg.n_elements)
         return {
             SEGMENTS: SegmentFeaturesMsg(
@@ -98,17 +115,62 @@ class FeatureUpdateStage(Stage):
                 mean_probs=pack_array(mean_probs.astype(np.float32)),
                 table_bytes=self.store.nbytes,
                 baseline_bytes=self.store.baseline_bytes(n_elements),
+                shape=pack_array(shape.astype(np.float32)),
             )
         }
+
+    def _update_shape(self, geo_msg: Any, geo_labels: np.ndarray, pose: np.ndarray) -> None:
+        """Fold this frame's shape cues of the segments with a valid GOOD into their means."""
+        if self.reference is None:
+            self.reference = reference_frame(pose)
+        valid = unpack_array(geo_msg.valid).astype(bool)
+        if not geo_msg.HasField("extents") or not valid.any():
+            return
+        cues = shape_cues(
+            unpack_array(geo_msg.extents)[valid],
+            unpack_array(geo_msg.normals)[valid],
+            unpack_array(geo_msg.centroids)[valid],
+            pose,
+            self.reference,
+        )
+        k = cues.shape[0]
+        self.shape.apply(
+            FrameFeatureStats(
+                labels=geo_labels[valid],
+                pixel_count=np.ones(k, np.int64),
+                cnn_sum=np.zeros((k, 1)),
+                entropy_sum=np.zeros(k),
+                geo=cues,
+                geo_valid=np.ones(k, bool),
+            )
+        )
 
     def snapshot(self) -> dict[str, np.ndarray]:
         state = {f"features/{k}": v for k, v in self.store.snapshot().items()}
         state.update({f"probs/{k}": v for k, v in self.probs.snapshot().items()})
+        state.update({f"shape/{k}": v for k, v in self.shape.snapshot().items()})
+        if self.reference is not None:
+            state["reference"] = self.reference.copy()
         return state
 
     def restore(self, state: Mapping[str, np.ndarray]) -> None:
         self.store.restore({k[9:]: v for k, v in state.items() if k.startswith("features/")})
         self.probs.restore({k[6:]: v for k, v in state.items() if k.startswith("probs/")})
+        shape = {k[6:]: v for k, v in state.items() if k.startswith("shape/")}
+        if shape:
+            self.shape.restore(shape)
+        else:  # a snapshot from before the shape cues: start them afresh
+            self.shape = SegmentFeatures(FeatureConfig(cnn_dim=1, geo_dim=len(CUE_NAMES)))
+        reference = state.get("reference")
+        self.reference = None if reference is None else np.asarray(reference, np.float64)
+
+
+def _rows_of(table: SegmentTable, labels: np.ndarray) -> np.ndarray:
+    """(L, C) raw geo means of ``table`` for ``labels`` (zero rows for labels it lacks)."""
+    out = np.zeros((labels.size, table.geo_mean.shape[1]), np.float32)
+    _, mine, theirs = np.intersect1d(labels, table.labels, return_indices=True)
+    out[mine] = table.geo_mean[theirs]
+    return out
 
 
 _N_CLASSES = 9

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from inseg_log.algorithms.good import GoodConfig, good_descriptors
+from inseg_log.algorithms.good import GoodBatch, GoodConfig, good_descriptors
 from inseg_log.arrays import header, pack_array, unpack_image
 from inseg_log.schemas.inseg.v1.learning_pb2 import GeometricDescriptors
 from inseg_log.stage import Channel, FrameContext, Stage
@@ -21,7 +21,7 @@ DESCRIPTORS = "/good/descriptors"
 
 def frame_descriptors(
     rendered: np.ndarray, vertex: np.ndarray, valid: np.ndarray, config: GoodConfig
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, GoodBatch, np.ndarray]:
     """GOOD descriptors of every label of R with valid vertices.
 
     Args:
@@ -30,8 +30,8 @@ def frame_descriptors(
         valid: (H, W) bool vertex validity.
 
     Returns:
-        labels (L,) uint32 ascending, descriptors (L, 3 bins^2) float32, valid (L,) bool,
-        point counts (L,) int32.
+        labels (L,) uint32 ascending, their :class:`GoodBatch` (descriptors (L, 3 bins^2),
+        valid, extents, normals, centroids), point counts (L,) int32. L may be 0.
     """
     mask = valid & (rendered > 0)
     point_labels = rendered[mask].astype(np.int64)
@@ -39,14 +39,15 @@ def frame_descriptors(
     batch = good_descriptors(
         vertex[mask],
         compact,
-        labels.size,
+        max(labels.size, 1),
         bins=config.bins,
         min_points=config.min_points,
         margin=config.margin,
         grid_center=config.grid_center,
     )
+    batch = GoodBatch(*(field[: labels.size] for field in batch))
     counts = np.bincount(compact, minlength=labels.size).astype(np.int32)
-    return labels.astype(np.uint32), batch.descriptors, batch.valid, counts
+    return labels.astype(np.uint32), batch, counts
 
 
 class GoodStage(Stage):
@@ -59,13 +60,16 @@ class GoodStage(Stage):
     def step(self, frame: FrameContext, inputs: Mapping[str, Any]) -> dict[str, Any]:
         vertex, _, valid = surface_arrays(inputs[SURFACE])
         rendered = unpack_image(inputs[RENDERED])
-        labels, descriptors, ok, counts = frame_descriptors(rendered, vertex, valid, self.config)
+        labels, batch, counts = frame_descriptors(rendered, vertex, valid, self.config)
         return {
             DESCRIPTORS: GeometricDescriptors(
                 header=header(frame.index, frame.stamp_ns),
                 labels=pack_array(labels),
-                descriptors=pack_array(descriptors),
-                valid=pack_array(ok),
+                descriptors=pack_array(batch.descriptors),
+                valid=pack_array(batch.valid),
                 point_counts=pack_array(counts),
+                extents=pack_array(batch.extents),
+                normals=pack_array(batch.normals),
+                centroids=pack_array(batch.centroids),
             )
         }

@@ -7,21 +7,27 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class GeometricDescriptors(_message.Message):
-    __slots__ = ("header", "labels", "descriptors", "valid", "point_counts")
+    __slots__ = ("header", "labels", "descriptors", "valid", "point_counts", "extents", "normals", "centroids")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     LABELS_FIELD_NUMBER: _ClassVar[int]
     DESCRIPTORS_FIELD_NUMBER: _ClassVar[int]
     VALID_FIELD_NUMBER: _ClassVar[int]
     POINT_COUNTS_FIELD_NUMBER: _ClassVar[int]
+    EXTENTS_FIELD_NUMBER: _ClassVar[int]
+    NORMALS_FIELD_NUMBER: _ClassVar[int]
+    CENTROIDS_FIELD_NUMBER: _ClassVar[int]
     header: _common_pb2.Header
     labels: _common_pb2.NdArray
     descriptors: _common_pb2.NdArray
     valid: _common_pb2.NdArray
     point_counts: _common_pb2.NdArray
-    def __init__(self, header: _Optional[_Union[_common_pb2.Header, _Mapping]] = ..., labels: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., descriptors: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., valid: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., point_counts: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ...) -> None: ...
+    extents: _common_pb2.NdArray
+    normals: _common_pb2.NdArray
+    centroids: _common_pb2.NdArray
+    def __init__(self, header: _Optional[_Union[_common_pb2.Header, _Mapping]] = ..., labels: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., descriptors: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., valid: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., point_counts: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., extents: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., normals: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., centroids: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ...) -> None: ...
 
 class SegmentFeatures(_message.Message):
-    __slots__ = ("header", "frame_labels", "frame_pixel_counts", "frame_cnn_sums", "frame_entropy_sums", "frame_prob_sums", "labels", "cnn", "geo", "entropy", "pixel_counts", "geo_counts", "mean_probs", "table_bytes", "baseline_bytes")
+    __slots__ = ("header", "frame_labels", "frame_pixel_counts", "frame_cnn_sums", "frame_entropy_sums", "frame_prob_sums", "labels", "cnn", "geo", "entropy", "pixel_counts", "geo_counts", "mean_probs", "table_bytes", "baseline_bytes", "shape")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     FRAME_LABELS_FIELD_NUMBER: _ClassVar[int]
     FRAME_PIXEL_COUNTS_FIELD_NUMBER: _ClassVar[int]
@@ -37,6 +43,7 @@ class SegmentFeatures(_message.Message):
     MEAN_PROBS_FIELD_NUMBER: _ClassVar[int]
     TABLE_BYTES_FIELD_NUMBER: _ClassVar[int]
     BASELINE_BYTES_FIELD_NUMBER: _ClassVar[int]
+    SHAPE_FIELD_NUMBER: _ClassVar[int]
     header: _common_pb2.Header
     frame_labels: _common_pb2.NdArray
     frame_pixel_counts: _common_pb2.NdArray
@@ -52,7 +59,8 @@ class SegmentFeatures(_message.Message):
     mean_probs: _common_pb2.NdArray
     table_bytes: int
     baseline_bytes: int
-    def __init__(self, header: _Optional[_Union[_common_pb2.Header, _Mapping]] = ..., frame_labels: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., frame_pixel_counts: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., frame_cnn_sums: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., frame_entropy_sums: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., frame_prob_sums: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., labels: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., cnn: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., geo: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., entropy: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., pixel_counts: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., geo_counts: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., mean_probs: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., table_bytes: _Optional[int] = ..., baseline_bytes: _Optional[int] = ...) -> None: ...
+    shape: _common_pb2.NdArray
+    def __init__(self, header: _Optional[_Union[_common_pb2.Header, _Mapping]] = ..., frame_labels: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., frame_pixel_counts: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., frame_cnn_sums: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., frame_entropy_sums: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., frame_prob_sums: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., labels: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., cnn: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., geo: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., entropy: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., pixel_counts: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., geo_counts: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., mean_probs: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., table_bytes: _Optional[int] = ..., baseline_bytes: _Optional[int] = ..., shape: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ...) -> None: ...
 
 class ClusterAssignments(_message.Message):
     __slots__ = ("header", "labels", "clusters", "n_clusters", "iterations", "converged", "mode")
