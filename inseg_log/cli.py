@@ -33,6 +33,67 @@ COMMANDS = (
 )
 
 
+#: One example per command, shown at the end of its ``--help``; each runs as written from the
+#: repository root (those reading runs/demo.mcap or runs/eta3.mcap after the demo and replay
+#: examples). tests/test_cli_help.py parses every one.
+EXAMPLES = {
+    "demo": "inseg-log demo",
+    "record": "inseg-log record synthetic:seed=3,frames=20 -o runs/room3.mcap",
+    "info": "inseg-log info runs/demo.mcap",
+    "synth": "inseg-log synth --seed 3 --frames 20 --out data/room3",
+    "recover": "inseg-log recover runs/demo.mcap -o runs/demo-recovered.mcap",
+    "check": "inseg-log check runs/demo.mcap",
+    "replay": "inseg-log replay runs/demo.mcap --from cluster --set cluster.eta=3.0 "
+    "-o runs/eta3.mcap",
+    "diff": "inseg-log diff runs/eta3.mcap runs/demo.mcap --tol /cluster/image=partition",
+    "view": "inseg-log view runs/demo.mcap --save runs/demo.rrd",
+    "layout": "inseg-log layout --foxglove runs/layout.json",
+    "export": "inseg-log export runs/demo.mcap --ply runs/map.ply --color cluster",
+    "train": "inseg-log train -o runs/unet.pt --rooms 2 --frames 8 --epochs 1",
+    "eval": "inseg-log eval runs/demo.mcap",
+    "bench": "inseg-log bench synthetic --frames 20 --json runs/bench.json",
+    "batch": "inseg-log batch eval --inputs 'runs/*.mcap' --out runs/report",
+    "bench-slam": "inseg-log bench-slam synthetic:seed=1 --frames 20 --no-open3d",
+    "inspect-graph": "inseg-log inspect-graph runs/demo.mcap",
+}
+#: What ``inseg-log`` without arguments lists: the commands a new user needs first.
+FIRST_COMMANDS = (
+    ("demo", "the whole pipeline on a synthetic room -> runs/demo.mcap"),
+    ("info", "what a recording holds: channels, frames, stages, timings"),
+    ("view", "the recording on rerun's timeline (or --spawn a viewer)"),
+    ("record", "your own data: tum:, icl:, 7scenes:, mcap:/bags, realsense"),
+    ("replay", "re-run from a stage with other settings (then `inseg-log diff`)"),
+)
+_NEEDS_DEMO = ("runs/demo.mcap", "runs/eta3.mcap", "runs/*.mcap")
+
+
+def example_epilog(name: str) -> str | None:
+    """The ``--help`` epilog of command ``name``: its example line (None when it has none)."""
+    line = EXAMPLES.get(name)
+    if line is None:
+        return None
+    after = ""
+    if any(p in line for p in _NEEDS_DEMO):
+        after = " (after `inseg-log demo`" + (
+            " and the replay example)" if "eta3" in line and name != "replay" else ")"
+        )
+    return f"example{after}:\n  {line}"
+
+
+def first_steps() -> str:
+    """The text ``inseg-log`` prints without arguments."""
+    lines = [__doc__.splitlines()[0], "", "Start here:"]
+    for name, what in FIRST_COMMANDS:
+        lines.append(f"  {EXAMPLES[name]}")
+        lines.append(f"      {what}")
+    lines += [
+        "",
+        f"All {len(COMMANDS)} commands: inseg-log --help.  One command: inseg-log COMMAND --help "
+        "(each ends with an example).",
+    ]
+    return "\n".join(lines)
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, exit 2, like every other error
         self.exit(2, f"{self.prog}: error: {message}\n")
@@ -54,13 +115,23 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         doc = (module.__doc__ or name).strip().splitlines()[0]
-        command = sub.add_parser(name.replace("_", "-"), help=doc, description=doc)
+        shown = name.replace("_", "-")
+        command = sub.add_parser(
+            shown,
+            help=doc,
+            description=doc,
+            epilog=example_epilog(shown),
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
         module.add_arguments(command)
         command.set_defaults(handler=module.run)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    if not (sys.argv[1:] if argv is None else list(argv)):
+        print(first_steps())
+        return 0
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
