@@ -145,3 +145,32 @@ def test_code_lookup_finds_the_same_view():
     assert code_dissimilarity(frame_code(c, d), frame_code(c, d)[None])[0] == 0.0
     empty = frame_code(c, np.zeros_like(d))
     assert np.isinf(code_dissimilarity(empty, empty[None])[0])
+
+
+@pytest.mark.slow
+def test_synthetic_room_blackout_and_jump():
+    """The same on a synthetic room (training seed, 320x240, sensor noise): camera at frame 69
+    goes dark for 15 frames and comes back at frame 20 (0.55 m, 59 deg away)."""
+    from inseg_log.sources.synthetic import SyntheticConfig, SyntheticSource
+
+    src = SyntheticSource(SyntheticConfig(seed=1003, frames=100))
+    order = list(range(70)) + [None] * BLACKOUT + list(range(20, 45))
+    t, rot = pose_distance(src.pose(69), src.pose(20))
+    assert t >= 0.5 and rot >= 30
+    slam, last, results, gt = DenseSlam(SlamConfig()), 0, [], []
+    for n, i in enumerate(order):
+        f = src.frame(last if i is None else i)
+        depth = np.zeros_like(f.depth) if i is None else f.depth
+        last = last if i is None else i
+        results.append(slam.step(f.color, depth, f.intrinsics, f.gt_pose if n == 0 else None))
+        gt.append(src.pose(last))
+    after = results[70 + BLACKOUT :]
+    resumed = next(i for i, r in enumerate(after) if r.tracking_ok)
+    assert resumed < 10 and any(r.state == "relocalised" for r in after[:resumed])
+    first = next(i for i, r in enumerate(after) if r.state == "relocalised")
+    est = np.array([r.pose for r in after[first:]])
+    assert ate_rmse(est, np.array(gt[70 + BLACKOUT + first :]), align=False) <= 0.02
+    for r, g in zip(results, gt, strict=True):
+        if r.tracking_ok:
+            t, rot = pose_distance(r.pose, g)
+            assert t < 0.03 and rot < 2.0
