@@ -234,9 +234,17 @@ class Recorder:
         return result
 
     def _state_before_frame(self) -> dict[str, dict[str, np.ndarray]]:
-        """A private copy of every stateful stage's state (restored when a frame is skipped)."""
+        """Every stateful stage's state before a frame (restored when the frame is skipped).
+
+        ``Stage.snapshot`` returns arrays the stage does not modify afterwards (the shipped
+        stages copy their state, as replay snapshots need); views into live state are copied
+        here. Cost: one snapshot per frame (~8 MB at 320x240 for SLAM + the label map).
+        """
         return {
-            stage.name: {k: np.array(v, copy=True) for k, v in stage.snapshot().items()}
+            stage.name: {
+                k: v if isinstance(v, np.ndarray) and v.base is None else np.array(v, copy=True)
+                for k, v in stage.snapshot().items()
+            }
             for stage in self.pipeline.stateful_stages()
         }
 
