@@ -153,7 +153,7 @@ def test_warm_up_leaves_nothing_to_compile_for_a_real_run(tmp_path: Path) -> Non
         from inseg_log.cli import main
         from inseg_log.warmup import numba_kernels
         main(["demo", "--frames", "3", "-o", {str(tmp_path / "d.mcap")!r}, "--no-progress"])
-        print(sum(sum(d.stats.cache_misses.values()) for _, d in numba_kernels()))
+        print([n for n, d in numba_kernels() if sum(d.stats.cache_misses.values())])
     """
     done = subprocess.run(
         [sys.executable, "-c", textwrap.dedent(code)],
@@ -164,4 +164,4 @@ def test_warm_up_leaves_nothing_to_compile_for_a_real_run(tmp_path: Path) -> Non
         cwd=tmp_path,
     )
     assert done.returncode == 0, done.stderr
-    assert done.stdout.strip().splitlines()[-1] == "0"
+    assert done.stdout.strip().splitlines()[-1] == "[]"  # no kernel compiled (cache misses)
