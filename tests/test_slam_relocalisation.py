@@ -174,3 +174,18 @@ def test_synthetic_room_blackout_and_jump():
         if r.tracking_ok:
             t, rot = pose_distance(r.pose, g)
             assert t < 0.03 and rot < 2.0
+
+
+def test_snapshot_without_keyframe_store_restores(blackout_run):
+    """Snapshots recorded before the keyframe store existed still restore (empty store)."""
+    frames, _ = blackout_run
+    slam = DenseSlam(CFG)
+    for n, (c, d, p) in enumerate(frames[:4]):
+        slam.step(c, d, SMALL, p if n == 0 else None)
+    old = {k: v for k, v in slam.snapshot().items()
+           if not k.startswith("keyframes/") and k not in ("state", "fails")}  # fmt: skip
+    resumed = DenseSlam(CFG)
+    resumed.restore(old)
+    assert len(resumed.keyframes) == 0
+    a, b = slam.step(*frames[4][:2], SMALL), resumed.step(*frames[4][:2], SMALL)
+    np.testing.assert_array_equal(a.pose, b.pose)

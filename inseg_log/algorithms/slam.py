@@ -539,8 +539,9 @@ class DenseSlam:
         self._blocks = np.array(state["blocks"], np.int32).reshape(-1, 3)
         self._k = np.array(state["k"], np.float64)
         self._size = (int(state["size"][0]), int(state["size"][1]))
-        self._state = _STATES[int(state["state"])]
-        self._fails = int(state["fails"])
+        # Snapshots written before the keyframe store existed restore with an empty one.
+        self._state = _STATES[int(state["state"])] if "state" in state else "tracking"
+        self._fails = int(state["fails"]) if "fails" in state else 0
         self.keyframes.restore({k[10:]: v for k, v in state.items() if k.startswith("keyframes/")})
         self._model = None
         if bool(state["has_model"]):

@@ -141,7 +141,8 @@ class KeyframeStore:
         }
 
     def restore(self, state: dict[str, np.ndarray]) -> None:
+        """Replace the store by a :meth:`snapshot` (an empty dict gives an empty store)."""
         d = 2 * CODE_W * CODE_H
-        self.codes = np.array(state["codes"], np.int8).reshape(-1, d)
-        self.poses = np.array(state["poses"], np.float64).reshape(-1, 4, 4)
-        self.frames = np.array(state["frames"], np.int64).reshape(-1)
+        self.codes = np.array(state.get("codes", np.zeros((0, d))), np.int8).reshape(-1, d)
+        self.poses = np.array(state.get("poses", np.zeros((0, 4, 4))), np.float64).reshape(-1, 4, 4)
+        self.frames = np.array(state.get("frames", np.zeros(0)), np.int64).reshape(-1)
