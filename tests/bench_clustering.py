@@ -86,3 +86,47 @@ def test_bench_mcl_only_250(benchmark) -> None:  # type: ignore[no-untyped-def]
     s = similarity_matrix(f_cnn, f_geo, entropy)
     result = benchmark(markov_cluster, s)
     assert result.converged
+
+
+def _drifting_map(n_segments: int, n_frames: int, changed_per_frame: int, seed: int = 3):
+    """A 1000-segment map seen over frames: each frame updates the features of the segments it
+    sees (``changed_per_frame``, ~6 % of the map), as the feature stage does."""
+    rng = np.random.default_rng(seed)
+    n_classes = 25
+    classes = rng.integers(0, n_classes, n_segments)
+    unit = lambda x: x / np.linalg.norm(x, axis=1, keepdims=True)  # noqa: E731
+    cnn = unit(rng.normal(size=(n_classes, 64))[classes] + 0.5 * rng.normal(size=(n_segments, 64)))
+    geo = rng.uniform(size=(n_classes, 75))[classes] ** 3
+    geo = unit(geo + 0.1 * rng.uniform(size=(n_segments, 75)))
+    shape = rng.normal(size=(n_classes, 4))[classes] + 0.2 * rng.normal(size=(n_segments, 4))
+    entropy = rng.uniform(0.5, 2.0, n_segments)
+    frames = []
+    for _ in range(n_frames):
+        seen = rng.choice(n_segments, changed_per_frame, replace=False)
+        cnn = cnn.copy()
+        cnn[seen] = unit(cnn[seen] + 0.02 * rng.normal(size=(changed_per_frame, 64)))
+        entropy = entropy.copy()
+        entropy[seen] = np.clip(entropy[seen] + 0.01 * rng.normal(size=changed_per_frame), 0, 2.1)
+        frames.append((cnn, geo, entropy, shape))
+    return np.arange(1, n_segments + 1), frames
+
+
+def test_bench_cluster_stage_1000_segments(benchmark) -> None:  # type: ignore[no-untyped-def]
+    """The cluster stage's work per frame at 1000 live segments, 60 of them updated a frame
+    (target: median <= 15 ms, p90 <= 30 ms on the 2-core machine)."""
+    from inseg_log.algorithms.mcl import ClusterTracker, DistanceCache
+
+    labels, frames = _drifting_map(1000, 40, 60)
+    config = MclConfig()
+    cache, tracker = DistanceCache(), ClusterTracker()
+    state = {"k": 0}
+    cluster_segments(*frames[0][:3], config, frames[0][3], cache=cache, labels=labels)
+
+    def step() -> None:
+        cnn, geo, entropy, shape = frames[1 + state["k"] % (len(frames) - 1)]
+        state["k"] += 1
+        result = cluster_segments(cnn, geo, entropy, config, shape, cache=cache, labels=labels)
+        tracker.update(labels, result.assignment)
+
+    benchmark.pedantic(step, rounds=30, iterations=1)
+    assert cache.recomputed_rows <= 60

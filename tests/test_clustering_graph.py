@@ -130,7 +130,7 @@ def test_knn_graph_is_symmetric_and_keeps_each_nodes_neighbours() -> None:
 @pytest.mark.parametrize(("n", "knn"), [(25, None), (80, 6), (300, 10)])
 def test_sparse_mcl_equals_dense_mcl(n: int, knn: int | None) -> None:
     cnn, geo, entropy, shape, _ = _table(n, seed=n)
-    config = MclConfig(knn=knn)
+    config = MclConfig(knn=knn, prune_top_k=None)  # the dense path prunes top-k after normalising
     graph = similarity_graph(segment_distances(cnn, geo, entropy, config, shape), config)
     dense = markov_cluster(graph.toarray(), config)
     sparse = markov_cluster_sparse(graph, config)
