@@ -7,10 +7,11 @@ install script (``scripts/setup.sh``) therefore runs::
 
     python -m inseg_log.warmup          # or: inseg-log-warmup, see --help
 
-which pushes a few tiny synthetic frames (160x120) through the whole stage table without writing
-anything. The kernels' argument types do not depend on the image size, so this compiles exactly
-the signatures a real run at any resolution uses with the default configuration (a config that
-changes a kernel's argument types compiles that one on first use, as before).
+which pushes three synthetic frames through the whole stage table without writing anything. The
+kernels' argument types do not depend on the image size, so this compiles exactly the signatures
+a real run at any resolution uses with the default configuration (a config that changes a
+kernel's argument types compiles that one on first use, as before). It also leaves the U-Net's
+ONNX export of the default frame size in its cache.
 
 Where the cache lives (numba's rules): ``$NUMBA_CACHE_DIR`` when set; otherwise a ``__pycache__``
 folder next to each source file when that folder is writable (an editable install: inside the
@@ -37,8 +38,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-WARMUP_WIDTH = 160
-WARMUP_HEIGHT = 120
 WARMUP_FRAMES = 3
 
 
@@ -119,12 +118,14 @@ def _check_writable(folders: Sequence[str]) -> None:
 
 
 def run_warmup(
-    frames: int = WARMUP_FRAMES, width: int = WARMUP_WIDTH, height: int = WARMUP_HEIGHT
+    frames: int = WARMUP_FRAMES, width: int | None = None, height: int | None = None
 ) -> WarmupReport:
-    """Run ``frames`` synthetic frames of ``width`` x ``height`` through every stage, in memory.
+    """Run ``frames`` synthetic frames of ``width`` x ``height`` (default: the configuration's
+    camera size, 320x240) through every stage, in memory.
 
-    Compiles (or loads from numba's cache) every kernel signature the default pipeline uses.
-    The U-Net runs on the CPU here (its first-call cost is per process, nothing to keep).
+    Compiles (or loads from numba's cache) every kernel signature the default pipeline uses, and
+    leaves the U-Net's ONNX export of that frame size in its cache (``unet_runtime``), which is
+    per frame size: the default size is the one a first ``demo`` uses.
     """
     from inseg_log.camera import frame_messages
     from inseg_log.config import build_config
@@ -138,16 +139,12 @@ def run_warmup(
     kernels = list(numba_kernels())
     _check_writable(cache_locations(kernels))
     before = _counts(kernels)
-    config = build_config(
-        overrides=[
-            f"camera.width={width}",
-            f"camera.height={height}",
-            "unet.device=cpu",
-            # a tiny element table, so the label map grows (and rehashes) in the warm-up too
-            "segmap.initial_capacity=16",
-        ]
-    )
-    source = open_source(f"synthetic:seed=1,frames={frames}", width, height, frames=frames)
+    size = [f"camera.width={width}"] if width else []
+    size += [f"camera.height={height}"] if height else []
+    # a tiny element table, so the label map grows (and rehashes) in the warm-up too
+    config = build_config(overrides=[*size, "segmap.initial_capacity=16"])
+    cam = config.camera
+    source = open_source(f"synthetic:seed=1,frames={frames}", cam.width, cam.height, frames=frames)
     with Pipeline(STAGE_TABLE, config, run=make_run_context(config)) as pipeline:
         for frame in source:
             inputs = frame_messages(frame, config.camera.depth_encoding)
