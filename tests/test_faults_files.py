@@ -108,7 +108,8 @@ def test_damaged_chunk_is_found_reported_and_salvaged(
         colors = [m.frame for m in rec.messages([COLOR])]
     with Recording.open(recording) as rec:
         original = [m.frame for m in rec.messages([COLOR])]
-    assert set(colors) <= set(original) and len(colors) >= len(original) - 1
+    # one channel per chunk (inseg_log/mcap_chunks.py): at most the damaged chunk's messages
+    assert set(colors) <= set(original) and len(colors) >= len(original) - per_chunk[3]
 
     for command in (("info", str(bad)), ("check", str(bad))):
         out = cli(*command)
