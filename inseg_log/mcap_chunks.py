@@ -17,7 +17,7 @@ still without decoding).
 from __future__ import annotations
 
 import struct
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from io import BytesIO
 from pathlib import Path
@@ -226,14 +226,20 @@ class GroupedWriter(McapWriter):
 class ChunkFile:
     """The chunks of a finished MCAP file, in file order, read as bytes or as raw messages."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(
+        self, path: str | Path, summary: Any = None, metadata: Mapping[str, Any] | None = None
+    ) -> None:
+        """Open ``path``; ``summary`` (its mcap Summary) and ``metadata`` (name -> key-value
+        dict) when already read, e.g. by ``Recording``, are not read again."""
         self.path = Path(path)
         self._stream = open(self.path, "rb")  # noqa: SIM115 - closed in close()
         try:
-            reader = make_reader(self._stream)
-            if not isinstance(reader, SeekingReader):  # pragma: no cover - files seek
-                raise ValueError(f"{path}: cannot seek")
-            summary = reader.get_summary()
+            if summary is None or metadata is None:
+                reader = make_reader(self._stream)
+                if not isinstance(reader, SeekingReader):  # pragma: no cover - files seek
+                    raise ValueError(f"{path}: cannot seek")
+                summary = reader.get_summary()
+                metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
             if summary is None:
                 raise ValueError(f"{path}: no summary section")
             self.chunks: list[ChunkIndex] = sorted(
@@ -242,10 +248,7 @@ class ChunkFile:
             self.channel_ids: dict[str, int] = {
                 ch.topic: cid for cid, ch in summary.channels.items()
             }
-            self.grouped = any(
-                m.name == LAYOUT_METADATA and m.metadata.get("layout") == LAYOUT
-                for m in reader.iter_metadata()
-            )
+            self.grouped = metadata.get(LAYOUT_METADATA, {}).get("layout") == LAYOUT
         except BaseException:
             self._stream.close()
             raise

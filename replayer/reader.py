@@ -133,6 +133,11 @@ class Recording:
             stream.close()
             raise
 
+    @property
+    def summary(self) -> Any:
+        """The file's MCAP summary section (channels, statistics, chunk indexes)."""
+        return self._summary
+
     def close(self) -> None:
         self._stream.close()
 

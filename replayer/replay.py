@@ -571,7 +571,7 @@ class Replayer:
         lo, hi = (min(times), max(times)) if times else (0, -1)
         copied = set(self.plan.copied)
         try:
-            source = ChunkFile(self.input)
+            source = ChunkFile(self.input, self.rec.summary, self.rec.metadata)
         except (ValueError, OSError, *_MCAP_ERRORS) as exc:
             raise RecordingError(f"{self.input}: cannot read its chunks ({exc})") from None
         with source:
