@@ -23,7 +23,7 @@ import numpy as np
 
 from inseg_log.arrays import header
 from inseg_log.camera import SOURCE_CHANNELS, frame_messages
-from inseg_log.errors import FrameSkipped, InsegError, RecordFailedError
+from inseg_log.errors import FrameSkipped, InputError, InsegError, RecordFailedError
 from inseg_log.frame import Frame
 from inseg_log.frame_timing import frame_timing_metadata
 from inseg_log.manifest import (
@@ -166,7 +166,14 @@ class Recorder:
     # -- writing ---------------------------------------------------------------------------
     def _write_raw(self, frame: Frame) -> tuple[FrameContext, dict[str, Any]]:
         ctx = FrameContext(frame.index, frame.timestamp_ns)
-        messages = frame_messages(frame, self.config.camera.depth_encoding)
+        try:
+            messages = frame_messages(frame, self.config.camera.depth_encoding)
+        except (ValueError, ArithmeticError) as exc:  # e.g. a NaN pose: bad source data
+            text = str(exc).splitlines()[0] if str(exc) else ""
+            raise InputError(
+                f"source frame {frame.index} cannot be recorded ({type(exc).__name__}: {text}; "
+                "a NaN or invalid pose, image or depth?)"
+            ) from exc
         with self._lock:
             if self._closed:  # a live source thread that outlived the recording
                 return ctx, messages

@@ -230,3 +230,23 @@ def test_a_disk_that_fills_while_finishing_keeps_the_partial(tmp_path: Path, sma
     report = recover(tmp_path / "run.mcap.partial", tmp_path / "fixed.mcap")
     with Recording.open(tmp_path / "fixed.mcap") as rec:
         assert rec.frames == list(range(len(rec.frames))) and report.frames == len(rec.frames)
+
+
+class NanPoseSource(TinySource):
+    """TinySource whose frame 3 has a NaN ground-truth pose."""
+
+    def __iter__(self):
+        for frame in super().__iter__():
+            if frame.index == 3:
+                frame.gt_pose[:] = np.nan
+            yield frame
+
+
+def test_a_nan_pose_in_the_source_keeps_the_frames_before_it(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    with pytest.raises(RecordFailedError) as info:
+        _recorder(path, NanPoseSource(6)).run_all()
+    assert "source frame 3 cannot be recorded" in str(info.value)
+    assert info.value.exit_code == 2  # bad input
+    with Recording.open(path) as rec:
+        assert rec.frames == [0, 1, 2] and rec.processed_frames() == [0, 1, 2]
