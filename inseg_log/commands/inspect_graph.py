@@ -3,7 +3,8 @@
     inseg-log inspect-graph run.mcap [--frame N] [--set cluster.eta=10] [--json]
 
 Rebuilds the clustering input of one frame (the /features/segments table, default: the last
-processed frame) with the recording's cluster config (plus --set overrides), and prints the
+processed frame) with the recording's cluster config (or, with --defaults, this version's) plus
+--set overrides, and prints the
 distribution of every distance term and of the final distance and similarity, the node degree,
 the cluster count and sizes, and, when the recording has /gt/class, how clusters relate to the
 ground-truth classes (purity, coverage, classes per cluster, clusters per class, and each term's
@@ -27,11 +28,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", type=Path, help="an inseg-log recording with /features/segments")
     parser.add_argument("--frame", type=int, help="frame to inspect (default: the last one)")
     parser.add_argument("--json", action="store_true", help="machine-readable output")
+    parser.add_argument(
+        "--defaults",
+        action="store_true",
+        help="start from this version's cluster defaults instead of the recording's config",
+    )
     add_config_options(parser)
 
 
 def inspect_frame(
-    path: Path, frame: int | None, overrides: list[str]
+    path: Path, frame: int | None, overrides: list[str], defaults: bool = False
 ) -> dict[str, Any]:
     """The graph statistics of one frame of ``path`` as JSON-able data."""
     from pydantic import ValidationError
@@ -65,7 +71,7 @@ def inspect_frame(
         topics = [t for t in (SEGMENT_FEATURES, SEGMAP_RENDERED, GT_CLASS) if t in rec.channels]
         group = next(g for _, _, g in rec.iter_frames(topics, frames=[frame]))
         manifest = rec.manifest
-        base = manifest.config if manifest else {}
+        base = manifest.config if manifest and not defaults else {}
     cluster_overrides = []
     for text in overrides:
         if not text.startswith("cluster."):
@@ -169,6 +175,6 @@ def format_report(report: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     if args.config is not None or args.preset or args.seed is not None:
         raise ConfigError("inspect-graph takes --set cluster.KEY=VALUE only")
-    report = inspect_frame(args.file, args.frame, list(args.overrides))
+    report = inspect_frame(args.file, args.frame, list(args.overrides), args.defaults)
     print(json.dumps(report, indent=1) if args.json else format_report(report))
     return 0
