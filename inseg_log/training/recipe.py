@@ -29,7 +29,13 @@ import cv2
 import numpy as np
 import torch
 
-from inseg_log.algorithms.unet import CHECKPOINT_FORMAT, UNet, UNetConfig, load_checkpoint
+from inseg_log.algorithms.unet import (
+    CHECKPOINT_FORMAT,
+    UNet,
+    UNetConfig,
+    file_sha256,
+    load_checkpoint,
+)
 from inseg_log.classes import TRAINED_CLASSES
 from inseg_log.training.augment import DomainRandomConfig, TextureBank, randomize
 from inseg_log.training.dataset import class_ids_to_targets, sequence_seed
@@ -140,10 +146,8 @@ def write_calibrated(path: Path, temperature: float) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from inseg_log.training.calibration import fit_temperature
-
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--train", type=Path, required=True)
+    p.add_argument("--train", type=Path)
     p.add_argument("--val", type=Path, required=True)
     p.add_argument("-o", "--output", type=Path, required=True)
     p.add_argument("--steps", type=int, default=1600)
@@ -156,7 +160,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--val-stride", type=int, default=1, help="use every N-th validation frame")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--calibrate-only", action="store_true",
+                   help="only fit and fold the temperature of OUTPUT (a finished run)")
     args = p.parse_args(argv)
+    if args.calibrate_only:
+        bank = TextureBank.from_folder(args.textures) if args.textures else None
+        val = validation_sets(list_frames(args.val)[:: args.val_stride], bank,
+                              DomainRandomConfig())
+        print(f"temperature {calibrate(args.output, val):.3f}")
+        return 0
+    if args.train is None:
+        p.error("--train is required")
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -174,9 +188,12 @@ def main(argv: list[str] | None = None) -> int:
         counts += np.bincount(t.ravel(), minlength=256)[: len(counts)]
     weight = torch.from_numpy(inverse_sqrt_weights(counts, 10.0))
     val = validation_sets(val_frames, bank, config)
+    init_info = None
     if args.init is not None:
-        model, _ = load_checkpoint(args.init)
+        model, init_ckpt = load_checkpoint(args.init)
         model.train()
+        init_info = {"sha256": file_sha256(args.init), "data": init_ckpt.get("data"),
+                     "train_config": init_ckpt.get("train_config")}  # fmt: skip
     else:
         model = UNet(UNetConfig())
     model = model.to(memory_format=torch.channels_last)
@@ -205,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
             "class_weights": dict(zip(TRAINED_CLASSES, weight.tolist(), strict=True)),
         },
         "metrics": [],
+        "init_checkpoint": init_info,
     }  # fmt: skip
     best = -1.0
     started = time.perf_counter()
@@ -247,16 +265,25 @@ def main(argv: list[str] | None = None) -> int:
                 best = row["val_miou"]
                 info["selected_step"] = step + 1
                 save(args.output, model, info)
-    model, checkpoint = load_checkpoint(args.output)
+    temperature = calibrate(args.output, val)
+    print(f"selected step {info.get('selected_step')}, temperature {temperature:.3f}")
+    return 0
+
+
+def calibrate(path: Path, val: dict[str, list[tuple[np.ndarray, np.ndarray]]]) -> float:
+    """Fit the softmax temperature of checkpoint ``path`` on the validation sets (clean + dr
+    pixels pooled) and fold it into the checkpoint; returns T."""
+    from inseg_log.training.calibration import fit_temperature
+
+    model, _ = load_checkpoint(path)
     logits, labels = [], []
     for items in val.values():
         _, lg, lb = evaluate_set(model, items)
         logits.append(lg)
         labels.append(lb)
     temperature = fit_temperature(np.concatenate(logits), np.concatenate(labels))
-    write_calibrated(args.output, temperature)
-    print(f"selected step {checkpoint.get('selected_step')}, temperature {temperature:.3f}")
-    return 0
+    write_calibrated(path, temperature)
+    return temperature
 
 
 if __name__ == "__main__":
