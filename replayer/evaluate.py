@@ -350,8 +350,10 @@ TABLE1_ROWS: dict[str, str] = {
 }
 #: Table 2 rows
 TABLE2_ROWS: dict[str, str] = {
+    "ours_geo_good_only": "Ours GEO-only, GOOD alone (paper)",
     "ours_geo_only": "Ours GEO-only",
     "ours_cnn_only": "Ours CNN-only",
+    "ours_good_only": "Ours, GOOD alone (paper)",
     "ours": "Ours",
 }
 
@@ -623,32 +625,38 @@ DEPTH_ONLY_OVERRIDES: tuple[str, ...] = (
     "slic.beta=2.0",
     "merge.use_color=false",
 )
-#: Ablation modes of the clustering similarity (Table 2), as replay overrides.
-ABLATION_MODES: dict[str, str] = {"ours_geo_only": "geo_only", "ours_cnn_only": "cnn_only"}
+#: Ablations of the clustering similarity (Table 2): system key -> (file suffix, overrides).
+#: "GOOD alone" drops the metric shape cues from the geometric term, as the paper has it.
+ABLATIONS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "ours_geo_only": ("geo_only", ("cluster.mode=geo_only",)),
+    "ours_cnn_only": ("cnn_only", ("cluster.mode=cnn_only",)),
+    "ours_geo_good_only": ("geo_good", ("cluster.mode=geo_only", "cluster.shape_weight=0")),
+    "ours_good_only": ("good", ("cluster.shape_weight=0",)),
+}
 
 
 def ablation_replays(
     path: str | Path, out_dir: str | Path, force: bool = True
 ) -> dict[str, tuple[Path, float]]:
-    """Replay ``path`` from the clustering stage in the GEO-only and CNN-only modes.
+    """Replay ``path`` from the clustering stage with each of :data:`ABLATIONS`.
 
     Returns {system key: (replayed recording, replay ms per frame)}; files are
-    ``out_dir/<stem>.<mode>.mcap``.
+    ``out_dir/<stem>.<suffix>.mcap``.
     """
     from inseg_log.replayer.replay import replay
 
     path, out_dir = Path(path), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     out: dict[str, tuple[Path, float]] = {}
-    for key, mode in ABLATION_MODES.items():
-        target = out_dir / f"{path.stem}.{mode}.mcap"
+    for key, (suffix, overrides) in ABLATIONS.items():
+        target = out_dir / f"{path.stem}.{suffix}.mcap"
         summary = replay(
             path,
             target,
             "cluster",
-            overrides=[f"cluster.mode={mode}"],
+            overrides=list(overrides),
             force=force,
-            command=f"eval --ablation (cluster.mode={mode})",
+            command=f"eval --ablation ({' '.join(overrides)})",
         )
         out[key] = (target, summary.ms_per_frame)
     return out
@@ -691,8 +699,10 @@ def _ordered(systems: Mapping[str, Scores]) -> dict[str, Scores]:
         "segment_semantic",
         "ours_depth_only",
         "ours",
+        "ours_geo_good_only",
         "ours_geo_only",
         "ours_cnn_only",
+        "ours_good_only",
     ]
     keys = [k for base in order for k in (base, f"{base}_hungarian") if k in systems]
     return {k: systems[k] for k in keys + [k for k in systems if k not in keys]}

@@ -254,7 +254,9 @@ def test_eval_cli_end_to_end(cli, tiny_recording: Path, tmp_path: Path) -> None:
     data = json.loads(out.read_text())
     systems = data["systems"]
     assert set(data["table1"]) == {"unet", "segment_semantic", "ours_depth_only", "ours"}
-    assert data["table2"] == ["ours_geo_only", "ours_cnn_only", "ours"]
+    assert data["table2"] == [
+        "ours_geo_good_only", "ours_geo_only", "ours_cnn_only", "ours_good_only", "ours",
+    ]  # fmt: skip
     for key in (
         "unet",
         "segment_semantic",
@@ -262,6 +264,8 @@ def test_eval_cli_end_to_end(cli, tiny_recording: Path, tmp_path: Path) -> None:
         "ours_hungarian",
         "ours_geo_only",
         "ours_cnn_only",
+        "ours_geo_good_only",
+        "ours_good_only",
     ):
         row = systems[key]
         assert row["frames"] == 2  # frames 0 and 2 of 3
