@@ -201,3 +201,39 @@ def test_sigterm_exits_143_with_a_finished_file(tmp_path: Path, unet_checkpoint:
 
     with Recording.open(out) as rec:
         assert rec.run_summary["interrupted"] == "True" and 0 < len(rec.frames) < 500
+
+
+@pytest.fixture
+def tiny_disk(tmp_path: Path) -> Iterator[Path]:
+    """A real 1 MiB tmpfs (root only; skipped where mounting is not allowed)."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    made = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mount)], capture_output=True
+    )
+    if made.returncode != 0:
+        pytest.skip("cannot mount a tmpfs here")
+    yield mount
+    subprocess.run(["umount", str(mount)], capture_output=True)
+
+
+def test_a_real_full_disk_keeps_a_recoverable_partial(
+    tiny_disk: Path, tmp_path: Path, cli, unet_checkpoint: str
+) -> None:
+    out = tiny_disk / "run.mcap"
+    result = cli(
+        "record", "synthetic:frames=400", "-o", str(out), "--no-progress",
+        "--set", "camera.width=64", "--set", "camera.height=48",
+        "--set", f"unet.checkpoint={unet_checkpoint}", "--set", "recorder.snapshot_interval=0",
+    )
+    _one_line_error(result, 1, "No space left on device", "run.mcap.partial", "recover")
+    partial = tiny_disk / "run.mcap.partial"
+    assert partial.exists() and not out.exists()
+    fixed = tmp_path / "fixed.mcap"
+    recovered = cli("recover", str(partial), "-o", str(fixed))
+    assert recovered.returncode == 3, recovered.stdout + recovered.stderr
+    from inseg_log.replayer.reader import Recording
+
+    with Recording.open(fixed) as rec:
+        frames = rec.frames
+    assert len(frames) >= 2 and frames == list(range(len(frames)))
