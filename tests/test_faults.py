@@ -56,6 +56,13 @@ class Picky(Stage):
         }
 
 
+class BadClose(Picky):
+    """Picky whose ``close`` fails too: a second error while cleaning up after the first."""
+
+    def close(self) -> None:
+        raise OSError(5, "Input/output error while releasing the device")
+
+
 TABLE = (ColorMean, DepthSum, Picky, Combine)
 
 
@@ -250,3 +257,18 @@ def test_a_nan_pose_in_the_source_keeps_the_frames_before_it(tmp_path: Path) -> 
     assert info.value.exit_code == 2  # bad input
     with Recording.open(path) as rec:
         assert rec.frames == [0, 1, 2] and rec.processed_frames() == [0, 1, 2]
+
+
+def test_an_error_while_cleaning_up_does_not_hide_the_first(tmp_path: Path) -> None:
+    from inseg_log.config import build_config, pipeline_config_model
+
+    table = (ColorMean, DepthSum, BadClose, Combine)
+    config = build_config(
+        overrides=["picky.crash_on=[2]"], model=pipeline_config_model(table)
+    )
+    path = tmp_path / "run.mcap"
+    with pytest.raises(RecordFailedError) as info:
+        Recorder(TinySource(5), config, path, stage_classes=table).run_all()
+    assert "kernel exploded" in str(info.value) and "Input/output" not in str(info.value)
+    with Recording.open(path) as rec:
+        assert rec.processed_frames() == [0, 1]
