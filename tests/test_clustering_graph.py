@@ -283,3 +283,19 @@ def test_cluster_quality_counts() -> None:
     assert quality.coverage == pytest.approx((150 / 170 + 1.0) / 2)
     assert quality.clusters_per_class == {5: 2, 12: 1}
     np.testing.assert_array_equal(quality.classes_per_cluster, [1, 2])
+
+
+def test_id_change_fraction() -> None:
+    # Segments 3 and 5 keep their ids, 8 changes, 9 is new, 1 left the map.
+    fraction = gs.id_change_fraction(
+        np.array([1, 3, 5, 8]), np.array([1, 1, 2, 2]), np.array([3, 5, 8, 9]),
+        np.array([1, 2, 3, 3]),
+    )  # fmt: skip
+    assert fraction == pytest.approx(1 / 3)
+    assert np.isnan(gs.id_change_fraction(np.array([1]), np.array([1]), np.array([2]),
+                                          np.array([1])))  # fmt: skip
+
+
+def test_recording_id_changes(demo_recording: Path) -> None:
+    stats = gs.recording_id_changes(str(demo_recording))
+    assert stats["frames"] == 3 and 0.0 <= stats["mean"] <= 1.0

@@ -155,3 +155,39 @@ def same_class_split(
         values = np.asarray(d)[i, j]
         out[name] = {"same": distribution(values[same]), "different": distribution(values[differ])}
     return out
+
+
+def id_change_fraction(
+    prev_labels: np.ndarray, prev_ids: np.ndarray, labels: np.ndarray, ids: np.ndarray
+) -> float:
+    """Fraction of the segments present in two consecutive frames whose cluster id changed
+    (NaN when they share no segment)."""
+    _, a, b = np.intersect1d(prev_labels, labels, return_indices=True)
+    if a.size == 0:
+        return float("nan")
+    return float(np.mean(np.asarray(prev_ids)[a] != np.asarray(ids)[b]))
+
+
+def recording_id_changes(path: str) -> dict[str, float]:
+    """Cluster-id stability of a recording's /cluster/assignments: the mean, median and p90 over
+    consecutive frame pairs of :func:`id_change_fraction`."""
+    from inseg_log.arrays import unpack_array
+    from inseg_log.replayer.reader import Recording
+
+    fractions = []
+    prev = None
+    with Recording.open(path) as rec:
+        for msg in rec.messages(["/cluster/assignments"]):
+            cur = (unpack_array(msg.message.labels), unpack_array(msg.message.clusters))
+            if prev is not None:
+                fractions.append(id_change_fraction(*prev, *cur))
+            prev = cur
+    values = np.array([f for f in fractions if np.isfinite(f)])
+    if values.size == 0:
+        return {"frames": 0, "mean": float("nan"), "median": float("nan"), "p90": float("nan")}
+    return {
+        "frames": int(values.size),
+        "mean": float(values.mean()),
+        "median": float(np.median(values)),
+        "p90": float(np.percentile(values, 90)),
+    }
