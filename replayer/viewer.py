@@ -593,7 +593,7 @@ class FrameLogger:
                 rr.Points3D(
                     labels.positions,
                     colors=id_colors(labels.ids),
-                    radii=0.03,
+                    radii=rr.components.Radius.ui_points(5.0),  # screen size: no blobs up close
                     labels=labels.texts,
                     show_labels=True,
                 ),
