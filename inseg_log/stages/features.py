@@ -35,7 +35,7 @@ SEGMENTS = "/features/segments"
 
 class FeatureUpdateStage(Stage):
     name = "features"
-    summary = "incremental per-segment CNN, GOOD and entropy means (eqs. 6-9)"
+    summary = "incremental per-segment CNN, GOOD, entropy (eqs. 6-9) and shape-cue means"
     config_model = FeatureConfig
     inputs = (RENDERED, LABELS, OUTPUTS, ENTROPY, DESCRIPTORS, POSE)
     outputs = (

@@ -55,7 +55,13 @@ class GoodStage(Stage):
     summary = "GOOD geometric descriptor per segment of the rendered label map"
     config_model = GoodConfig
     inputs = (RENDERED, SURFACE)
-    outputs = (Channel(DESCRIPTORS, GeometricDescriptors, doc="per-segment 75-d GOOD"),)
+    outputs = (
+        Channel(
+            DESCRIPTORS,
+            GeometricDescriptors,
+            doc="per-segment 75-d GOOD, LRF extents, normal and centroid",
+        ),
+    )
 
     def step(self, frame: FrameContext, inputs: Mapping[str, Any]) -> dict[str, Any]:
         vertex, _, valid = surface_arrays(inputs[SURFACE])
