@@ -249,6 +249,7 @@ class NanPoseSource(TinySource):
             yield frame
 
 
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # numpy on the NaN pose
 def test_a_nan_pose_in_the_source_keeps_the_frames_before_it(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     with pytest.raises(RecordFailedError) as info:
