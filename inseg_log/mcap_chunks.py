@@ -281,6 +281,7 @@ class ChunkFile:
         counts = _message_counts(indexes) if indexes else {}
         if len(record) != index.chunk_length:
             raise ValueError(f"{self.path}: truncated chunk at {index.chunk_start_offset}")
+        _check_chunk(self.path, record, index.chunk_start_offset)  # never copy damage on
         return RawChunk(index=index, record=record, message_indexes=indexes, counts=counts)
 
     def messages(self, index: ChunkIndex) -> Iterator[Message]:
@@ -288,6 +289,20 @@ class ChunkFile:
         self._stream.seek(index.chunk_start_offset + 9)  # opcode and record length
         body = self._stream.read(index.chunk_length - 9)
         chunk = Chunk.read(ReadDataStream(BytesIO(body)))
-        for record in breakup_chunk(chunk):
+        for record in breakup_chunk(chunk, validate_crc=True):
             if isinstance(record, Message):
                 yield record
+
+
+def _check_chunk(path: Path, record: bytes, offset: int) -> None:
+    """RecordingError (one line) when the chunk record's data fails its CRC or decompression
+    (see ``inseg_log.recorder.scan``); costs one decompression, no decoding."""
+    from inseg_log.errors import RecordingError
+    from inseg_log.recorder.scan import open_chunk
+
+    _, bad = open_chunk(record[9:], -1, offset)
+    if bad is not None:
+        raise RecordingError(
+            f"{path}: corrupt data: chunk at byte {offset}: {bad.reason}; "
+            f"`inseg-log recover {path} -o FIXED.mcap` salvages the intact chunks"
+        )

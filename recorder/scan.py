@@ -215,7 +215,7 @@ def scan(f: IO[bytes], state: ScanState) -> Iterator[ScanEvent]:
         if opcode == Opcode.CHUNK:
             ordinal = state.chunks
             state.chunks += 1
-            records, bad = _open_chunk(body, ordinal, start)
+            records, bad = open_chunk(body, ordinal, start)
             if bad is not None:
                 state.bad_chunks.append(bad)
                 last_bad = bad
@@ -235,7 +235,7 @@ def _safe_parse(opcode: int, body: bytes) -> Any:
         return None
 
 
-def _open_chunk(body: bytes, ordinal: int, offset: int) -> tuple[list[Any], BadChunk | None]:
+def open_chunk(body: bytes, ordinal: int, offset: int) -> tuple[list[Any], BadChunk | None]:
     try:
         chunk = Chunk.read(ReadDataStream(BytesIO(body)))
     except Exception as exc:

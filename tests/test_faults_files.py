@@ -185,3 +185,26 @@ def test_recover_refuses_its_input_and_non_mcap(recording: Path, tmp_path: Path,
     text.write_text("hello")
     result = cli("check", str(text))
     assert result.returncode == 2 and "not an MCAP file" in result.stderr
+
+
+def test_replay_never_copies_a_damaged_chunk_on(tmp_path: Path) -> None:
+    """Replay copies untouched chunks as bytes: a damaged one is refused, not propagated."""
+    from inseg_log.replayer.replay import replay
+
+    from stages_for_tests import REPLAY_TABLE, make_replay_config
+
+    rec = tmp_path / "run.mcap"
+    Recorder(TinySource(6), make_replay_config(), rec, stage_classes=REPLAY_TABLE).run_all()
+    with open(rec, "rb") as f:
+        summary = make_reader(f).get_summary()
+    color = next(cid for cid, c in summary.channels.items() if c.topic == COLOR)
+    target = next(ci for ci in summary.chunk_indexes if set(ci.message_index_offsets) == {color})
+    data = bytearray(rec.read_bytes())
+    data[target.chunk_start_offset + target.chunk_length // 2] ^= 0x08
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(RecordingError, match=f"chunk at byte {target.chunk_start_offset}"):
+        replay(bad, tmp_path / "out.mcap", "accum", stage_classes=REPLAY_TABLE)
+    assert not (tmp_path / "out.mcap").exists()
+    replay(rec, tmp_path / "ok.mcap", "accum", stage_classes=REPLAY_TABLE)  # intact: fine
+    assert check_file(tmp_path / "ok.mcap").ok
