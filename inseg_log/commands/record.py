@@ -103,6 +103,11 @@ def run(args: argparse.Namespace) -> int:
     print_summary(summary, progress.first_done)
     if viewer is not None:  # a gRPC server keeps serving the finished run until Ctrl-C
         viewer.close(keep_serving=not summary.interrupted)
+    if summary.failed_frames:  # frames a stage could not process: recorded as skipped
+        failed = summary.failed_frames
+        shown = "; ".join(f"frame {f}: {why}" for f, why in failed[:3])
+        more = f" (+{len(failed) - 3} more)" if len(failed) > 3 else ""
+        print(f"  skipped by a stage: {shown}{more}")
     if args.frames is not None and summary.frames < args.frames and not summary.interrupted:
         print(f"  the source ended after {summary.frames} frames (--frames {args.frames})")
     if summary.signal == signal.SIGTERM:
