@@ -142,6 +142,27 @@ def run_open3d(
     return SystemRun(np.array(poses), 1e3 * np.array(wall), 1e3 * np.array(cpu), fails)
 
 
+def run_open3d_isolated(
+    frames: Sequence[Frame], target: Callable[..., SystemRun] | None = None, **kwargs: Any
+) -> SystemRun:
+    """:func:`run_open3d` in a child process: Open3D's SLAM pipeline has been seen to die of a
+    segmentation fault on a loaded machine; that must fail the comparison, not kill the caller.
+
+    ``target`` (default :func:`run_open3d`, a module-level function) is called with ``frames``
+    and ``kwargs``. Raises RuntimeError when the child dies.
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+        try:
+            return pool.submit(target or run_open3d, list(frames), **kwargs).result()
+        except BrokenProcessPool:
+            raise RuntimeError("Open3D's SLAM pipeline crashed (its process died)") from None
+
+
 def compare(
     name: str,
     frames: Sequence[Frame],
@@ -169,9 +190,9 @@ def compare(
         ate, ms = 100 * ours["ate_aligned_m"], ours["median_wall_ms"]
         log(f"{name}: ours ATE {ate:.2f} cm, {ms:.1f} ms")
     if open3d:
-        o3 = run_open3d(
-            frames, config.voxel_size, config.depth_min, config.depth_max,
-            depth_scale=config.depth_scale,
+        o3 = run_open3d_isolated(
+            frames, voxel_size=config.voxel_size, depth_min=config.depth_min,
+            depth_max=config.depth_max, depth_scale=config.depth_scale,
         ).summary(gt)  # fmt: skip
         out["open3d"] = o3
         out["ratio_ours_over_open3d"] = {

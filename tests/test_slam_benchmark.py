@@ -62,3 +62,16 @@ def test_cli_bad_input_is_one_line(tmp_path, capsys):
     assert main(["bench-slam", f"7scenes:{tmp_path / 'missing'}"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and all(line.startswith("inseg-log bench-slam: error:") for line in err)
+
+
+def _crash(frames, **kwargs):
+    import os
+
+    os.abort()  # what a segmentation fault inside Open3D does to the process
+
+
+def test_a_crashing_open3d_fails_cleanly(frames):
+    from inseg_log.replayer.slam_benchmark import run_open3d_isolated
+
+    with pytest.raises(RuntimeError, match="crashed"):
+        run_open3d_isolated(frames[:2], target=_crash)

@@ -33,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from inseg_log.errors import InputError
+    from inseg_log.errors import InputError, InsegError
     from inseg_log.replayer.slam_benchmark import compare, format_results
     from inseg_log.sources.spec import open_source
 
@@ -51,6 +51,8 @@ def run(args: argparse.Namespace) -> int:
             )  # fmt: skip
         except ValueError as exc:
             raise InputError(str(exc)) from None
+        except RuntimeError as exc:
+            raise InsegError(str(exc)) from None
     print(format_results(results))
     if args.json:
         doc = {
