@@ -673,6 +673,7 @@ class ViewSummary:
     seconds: float
     notes: list[str]
     stream: rr.RecordingStream | None = None
+    logged: int | None = None  # frames logged (fewer than ``frames`` with ``every`` > 1)
     server: StartedServer | None = None
 
     @property
@@ -743,6 +744,7 @@ def view_recording(
             rec.disconnect()
     return ViewSummary(
         frames=len(selected),
+        logged=logger.frames_logged,
         seconds=time.perf_counter() - t0,
         notes=notes,
         stream=rec if server is not None else None,

@@ -199,3 +199,27 @@ def test_bind_and_port_defaults() -> None:
     for bad in ("lots", "1 gigabyte", "-1GB", ""):
         with pytest.raises(ConfigError):
             check_memory_limit(bad)
+
+
+@pytest.mark.slow
+def test_record_rerun_serve_cli(tmp_path: Path) -> None:
+    """The whole pipeline, live into a gRPC server; served until Ctrl-C after the run."""
+    port = free_port()
+    args = ["record", "synthetic:frames=3", "-o", str(tmp_path / "r.mcap"), "--no-progress"]
+    args += ["--rerun", "serve", "--rerun-port", str(port)]
+    args += ["--set", "camera.width=160", "--set", "camera.height=120"]
+    server = subprocess.Popen(
+        [*VIEW_SERVE[:3], *args],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    lines = _wait_for_line(server, "still serving", timeout=300)
+    assert any(line.startswith("serving on") and f":{port}/proxy" in line for line in lines)
+    client = Download(server_url("127.0.0.1", port), tmp_path / "dl")
+    client.wait_for(bp.CENTROIDS)
+    server.send_signal(signal.SIGINT)
+    assert server.wait(timeout=60) == 0, server.stderr.read()  # type: ignore[union-attr]
+    assert port_free("127.0.0.1", port)
+    data = read_rrd(client.finish())
+    assert data[bp.RGB]["frames"] == {0, 1, 2}
+    assert data[f"{bp.TIMING}/cluster"]["frames"] == {0, 1, 2}

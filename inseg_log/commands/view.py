@@ -144,7 +144,9 @@ def run(args: argparse.Namespace) -> int:
         tmp.replace(args.save)
     print(
         f"{summary.frames} frames in {summary.seconds:.1f} s "
-        f"({summary.frames_per_second:.1f} frames/s)" + (f" -> {args.save}" if args.save else ""),
+        + (f"({summary.logged} logged, --every {args.every}) " if args.every > 1 else "")
+        + f"({summary.frames_per_second:.1f} frames/s)"
+        + (f" -> {args.save}" if args.save else ""),
         file=sys.stderr,
     )
     if summary.stream is not None:
