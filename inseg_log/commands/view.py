@@ -83,6 +83,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"log the map every N-th logged frame and on the last (default {defaults.map_every})",
     )
     parser.add_argument(
+        "--label-budget",
+        type=int,
+        default=defaults.label_budget,
+        metavar="N",
+        help=f"text labels in the 3D view at most, largest first (default {defaults.label_budget})",
+    )
+    parser.add_argument(
         "--segment-labels",
         action="store_true",
         help="label every segment centroid with its cluster (default: one label per cluster)",
@@ -101,6 +108,8 @@ def viewer_config_from(args: argparse.Namespace):
     from inseg_log.errors import ConfigError
     from inseg_log.replayer.viewer import ViewerConfig
 
+    if args.label_budget < 0:
+        raise ConfigError(f"--label-budget {args.label_budget}: expected >= 0")
     for name in ("every", "max_points", "map_every"):
         if getattr(args, name) < 1:
             raise ConfigError(f"--{name.replace('_', '-')} {getattr(args, name)}: expected >= 1")
@@ -109,6 +118,7 @@ def viewer_config_from(args: argparse.Namespace):
         map_points=args.max_points,
         map_every=args.map_every,
         segment_labels=args.segment_labels,
+        label_budget=args.label_budget,
         timeline=args.timeline,
     )
 
