@@ -13,7 +13,8 @@ from inseg_log.errors import ConfigError
 def test_defaults_are_the_papers_constants() -> None:
     c = PipelineConfig()
     assert (c.merge.sigma_lambda, c.merge.sigma_phi) == (7.0, 0.8)
-    assert c.cluster.eta == 6.0
+    # Clustering constants are calibrated on training rooms instead (docs/results.md; the
+    # paper's eq. 11 is tested in tests/test_mcl.py).
     assert (c.slic.alpha, c.slic.beta, c.slic.n_superpixels) == (110.0, 0.5, 250)
     assert (c.camera.width, c.camera.height) == (320, 240)
     assert c.cluster.n_trained_classes == 9 and c.features.cnn_dim == 64

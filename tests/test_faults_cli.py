@@ -188,7 +188,7 @@ def test_sigterm_exits_143_with_a_finished_file(tmp_path: Path, unet_checkpoint:
     try:
         partial = tmp_path / "term.mcap.partial"
         deadline = time.monotonic() + 240
-        while not (partial.exists() and partial.stat().st_size > 20_000):
+        while not (partial.exists() and partial.stat().st_size > 150_000):  # a few frames flushed
             assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
             time.sleep(0.2)
         proc.send_signal(signal.SIGTERM)
