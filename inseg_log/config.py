@@ -283,7 +283,17 @@ def _changed_keys(a: Any, b: Any, prefix: str) -> list[str]:
         for key in sorted(set(a) | set(b)):
             out += _changed_keys(a.get(key), b.get(key), f"{prefix}.{key}")
         return out
-    return [] if a == b else [prefix]
+    return [] if a == b or _same_file(a, b) else [prefix]
+
+
+def _same_file(a: Any, b: Any) -> bool:
+    """Two path strings naming one existing file (e.g. a relative and an absolute checkpoint)."""
+    if not (isinstance(a, str) and isinstance(b, str)):
+        return False
+    try:
+        return Path(a).is_file() and Path(b).is_file() and Path(a).samefile(b)
+    except OSError:
+        return False
 
 
 def refuse_unreplayed_changes(

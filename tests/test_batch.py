@@ -153,7 +153,7 @@ def test_rerun_skips_up_to_date_outputs_and_redoes_stale_ones(recorded, tmp_path
 def test_replay_then_diff_against_goldens(recorded, tmp_path):
     out, _ = recorded
     inputs = [str(p) for p in recordings(out)]
-    replay = batch.JobSpec("replay", from_stage="cluster", overrides=("cluster.eta=1.5",))
+    replay = batch.JobSpec("replay", from_stage="cluster", overrides=("cluster.eta=4.0",))
     replayed = run(replay, inputs, tmp_path / "eta")
     assert [r.status for r in replayed.results] == ["done"] * 3
     assert all(r.result["stages"] == ["cluster"] for r in replayed.results)
