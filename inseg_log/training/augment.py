@@ -49,6 +49,10 @@ class DomainRandomConfig(BaseModel):
 
     scale: tuple[float, float] = Field((0.6, 1.25), description="Zoom factor range before crop.")
     hflip: bool = True
+    p_rendered: float = Field(
+        0.0, ge=0, le=1, description="Whole crop keeps its rendered appearance (no retexture or "
+        "clutter; lighting and camera still apply)."
+    )
     p_keep: float = Field(0.3, ge=0, le=1, description="Instance keeps its rendered colours.")
     p_solid: float = Field(0.2, ge=0, le=1, description="Instance gets one random colour.")
     p_photo: float = Field(0.25, ge=0, le=1, description="Photo texture (when a bank is given).")
@@ -356,8 +360,9 @@ def randomize(
     color = color[y0 : y0 + ch, x0 : x0 + cw].astype(np.float32) / 255.0
     targets = targets[y0 : y0 + ch, x0 : x0 + cw].copy()
     instance = instance[y0 : y0 + ch, x0 : x0 + cw]
-    color = _retexture(color, instance, config, rng, bank)
-    _clutter(color, targets, config, rng, bank)
+    if rng.random() >= config.p_rendered:
+        color = _retexture(color, instance, config, rng, bank)
+        _clutter(color, targets, config, rng, bank)
     color = _lighting(color, config, rng)
     _borders(color, targets, config, rng)
     out = _camera(color, config, rng)

@@ -160,6 +160,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--val-stride", type=int, default=1, help="use every N-th validation frame")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--p-rendered", type=float, default=0.0,
+                   help="share of crops that keep their rendered appearance (see augment.py)")
     p.add_argument("--calibrate-only", action="store_true",
                    help="only fit and fold the temperature of OUTPUT (a finished run)")
     args = p.parse_args(argv)
@@ -175,6 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     config = DomainRandomConfig()
+    train_config = DomainRandomConfig(p_rendered=args.p_rendered)
     bank = TextureBank.from_folder(args.textures) if args.textures else None
     train_frames = list_frames(args.train)
     val_frames = list_frames(args.val)[:: args.val_stride]
@@ -213,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
             "init": str(args.init) if args.init else None,
             "textures": str(args.textures) if args.textures else None,
         },
-        "augment": config.model_dump(mode="json"),
+        "augment": train_config.model_dump(mode="json"),
         "data": {
             "train": {"roots": [str(args.train)], "n_frames": len(train_frames),
                       "synthetic_seeds": train_seeds},
@@ -237,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
             index = int(order[step * args.batch + k])
             color, tg, inst = read_frame(train_frames[index])
             rng = np.random.default_rng([args.seed, step, k])
-            c, t = randomize(color, tg, inst, rng, config, tuple(args.crop), bank)
+            c, t = randomize(color, tg, inst, rng, train_config, tuple(args.crop), bank)
             images.append(c)
             targets.append(t)
         x, t = _batch(images, targets)
