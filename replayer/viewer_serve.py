@@ -27,8 +27,6 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-import rerun as rr
-
 from inseg_log.errors import ConfigError, InsegError
 
 #: rerun's conventional proxy port, used by default when it is free.
@@ -183,6 +181,8 @@ def make_server_sink(options: ServeOptions) -> StartedServer:
     # rerun joins "ip:port" as given: an IPv6 address needs its brackets.
     host = f"[{options.bind}]" if _family(options.bind) == socket.AF_INET6 else options.bind
     try:
+        import rerun as rr  # here, not at import: the CLI builds its parser from this module
+
         sink = rr.GrpcServerSink(host, port, server_memory_limit=memory_limit)
     except (RuntimeError, ValueError) as exc:
         raise ServeError(f"cannot serve on {options.bind}:{port}: {exc}") from None

@@ -23,6 +23,7 @@ on the same machine.
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import io
 import os
 import warnings
@@ -266,15 +267,14 @@ def load_runtime(
             raise RuntimeError(f"unet.runtime=onnxruntime: {exc}") from None
         network = SegmentationNetwork.from_checkpoint(path, device="cpu")
         return TorchUNetRuntime(network, note=f"onnxruntime not importable ({exc})")
-    try:
-        import onnx  # noqa: F401 - the exporter needs it
-    except ImportError as exc:
+    if importlib.util.find_spec("onnx") is None:  # the exporter needs it (imported on export:
+        # importing it costs ~0.6 s at start even when the export is cached)
         if runtime == "onnxruntime":
             raise RuntimeError(
-                f"unet.runtime=onnxruntime: cannot export the network: {exc}"
+                "unet.runtime=onnxruntime: cannot export the network: No module named 'onnx'"
             ) from None
         network = SegmentationNetwork.from_checkpoint(path, device="cpu")
-        return TorchUNetRuntime(network, note=f"onnx (the exporter) not importable ({exc})")
+        return TorchUNetRuntime(network, note="onnx (the exporter) not importable")
     model, _ = load_checkpoint(path)
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
     if use_cuda and "CUDAExecutionProvider" in ort.get_available_providers():
