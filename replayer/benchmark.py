@@ -446,13 +446,23 @@ class BenchResult:
             return None
         return float(np.mean(self.recorded_ms) / self.replay_ms)
 
+    def cluster_id_changes(self) -> dict[str, float] | None:
+        """Cluster-id stability of the recorded run: per consecutive frame pair, the fraction of
+        shared segments whose cluster id changed (mean, median, p90); None without clusters."""
+        from inseg_log.algorithms.graph_stats import recording_id_changes
+
+        if not Path(self.recording).is_file():
+            return None
+        stats = recording_id_changes(str(self.recording))
+        return stats if stats["frames"] else None
+
     def to_json(self) -> dict[str, Any]:
         """Keys: stages {name: median_ms, p90_ms, mean_ms, max_ms, level, paper_component,
         paper_ms}, total_median_ms, total_p90_ms, total_mean_ms, hz, unrecorded_median_ms,
         unrecorded_hz, recording_overhead (ratio of medians), recording_overhead_mean,
         bytes_per_frame, n_segments, n_elements, feature_table_bytes, feature_baseline_bytes,
         ate_rmse_m, ate_rmse_unaligned_m, map_building {median_ms, frames_20_39_ms,
-        frames_180_199_ms, growth_ratio},
+        frames_180_199_ms, growth_ratio}, cluster_id_changes {frames, mean, median, p90},
         replay_cluster_ms_per_frame, replay_cluster_speedup, machine, device, cuda_device,
         frames, source, overrides, per_frame_ms {recorded, unrecorded}, memory_curve."""
         total = self.total
@@ -491,6 +501,7 @@ class BenchResult:
             "ate_rmse_m": self.ate_rmse_m,
             "ate_rmse_unaligned_m": self.ate_rmse_unaligned_m,
             "map_building": self.map_building(),
+            "cluster_id_changes": self.cluster_id_changes(),
             "replay_cluster_ms_per_frame": self.replay_ms,
             "replay_cluster_speedup": self.replay_speedup,
             "replay": self.replays,

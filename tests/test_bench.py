@@ -141,6 +141,8 @@ def test_bench_json_has_every_key_with_sane_values(
     slowest_map_stage = max(js["stages"][n]["median_ms"] for n in map_stages)
     assert js["map_building"]["median_ms"] >= slowest_map_stage
     assert js["map_building"]["growth_ratio"] is None  # needs 200 frames
+    ids = js["cluster_id_changes"]
+    assert ids["frames"] == js["frames"] - 1 and 0.0 <= ids["mean"] <= 1.0
     assert js["machine"] and js["device"] in ("cpu", "cuda", "cuda:0")
     if js["device"].startswith("cuda"):
         assert js["cuda_device"]
