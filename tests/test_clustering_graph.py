@@ -299,3 +299,21 @@ def test_id_change_fraction() -> None:
 def test_recording_id_changes(demo_recording: Path) -> None:
     stats = gs.recording_id_changes(str(demo_recording))
     assert stats["frames"] == 3 and 0.0 <= stats["mean"] <= 1.0
+
+
+def test_keep_largest_matches_a_stable_sort_with_ties() -> None:
+    from inseg_log.algorithms.mcl import _keep_largest
+
+    rng = np.random.default_rng(12)
+    for trial in range(50):
+        n = int(rng.integers(5, 60))
+        k = int(rng.integers(1, n))
+        cols = rng.permutation(200)[:n].astype(np.int64)
+        acc = np.zeros(200)
+        acc[cols] = np.round(rng.uniform(size=n), 1)  # many ties
+        # Reference: k largest, ties to the lower column index.
+        order = sorted(cols.tolist(), key=lambda j: (-acc[j], j))[:k]
+        work = cols.copy()
+        kept = _keep_largest(acc.copy(), work, n, k, np.empty(n), np.empty(n, np.int64))
+        assert kept == k, trial
+        assert sorted(work[:kept].tolist()) == sorted(order), trial

@@ -671,29 +671,54 @@ def _csr_from_dense(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 @numba.njit(cache=True, nogil=True)
-def _keep_largest(acc, cols, count, k):
+def _kth_largest(values: np.ndarray, count: int, k: int) -> float:
+    """The k-th largest of ``values[:count]`` (1-based k), by in-place selection (Hoare's
+    quickselect with a middle pivot: deterministic, no allocation; reorders ``values``)."""
+    target = count - k  # index of the k-th largest in ascending order
+    lo, hi = 0, count - 1
+    while lo < hi:
+        pivot = values[(lo + hi) // 2]
+        i, j = lo, hi
+        while i <= j:
+            while values[i] < pivot:
+                i += 1
+            while values[j] > pivot:
+                j -= 1
+            if i <= j:
+                values[i], values[j] = values[j], values[i]
+                i += 1
+                j -= 1
+        if target <= j:
+            hi = j
+        elif target >= i:
+            lo = i
+        else:
+            break
+    return values[target]
+
+
+@numba.njit(cache=True, nogil=True)
+def _keep_largest(acc, cols, count, k, scratch, ties):
     """Keep the k largest ``acc[cols[:count]]`` (ties: the lower column index), zero the rest;
-    the kept columns are moved to the front of ``cols`` in their order. Returns k."""
-    values = np.empty(count)
+    the kept columns are moved to the front of ``cols`` in their order. ``scratch`` and ``ties``
+    are work arrays of at least ``count`` entries. Returns k."""
     for c in range(count):
-        values[c] = acc[cols[c]]
-    kth = np.partition(values, count - k)[count - k]  # the k-th largest value
+        scratch[c] = acc[cols[c]]
+    kth = _kth_largest(scratch, count, k)
     above = 0
-    for c in range(count):
-        if values[c] > kth:
-            above += 1
-    ties = np.empty(count, dtype=np.int64)
     n_ties = 0
     for c in range(count):
-        if values[c] == kth:
+        v = acc[cols[c]]
+        if v > kth:
+            above += 1
+        elif v == kth:
             ties[n_ties] = cols[c]
             n_ties += 1
-    ties = np.sort(ties[:n_ties])
-    last_tie = ties[k - above - 1]  # ties up to this column index are kept
+    last_tie = np.sort(ties[:n_ties])[k - above - 1]  # ties up to this column index are kept
     m = 0
     for c in range(count):
         j = cols[c]
-        v = values[c]
+        v = acc[j]
         if v > kth or (v == kth and j <= last_tie):
             cols[m] = j
             m += 1
@@ -726,6 +751,8 @@ def _sparse_mcl_step(indptr, indices, data, inflation, threshold, top_k):
     old = np.zeros(n)
     mark = np.full(n, -1, dtype=np.int64)
     touched = np.empty(n, dtype=np.int64)
+    scratch = np.empty(n)
+    ties = np.empty(n, dtype=np.int64)
     square = inflation == 2.0
     delta = 0.0
     pos = 0
@@ -761,7 +788,7 @@ def _sparse_mcl_step(indptr, indices, data, inflation, threshold, top_k):
                 cols[kept_n] = j
                 kept_n += 1
         if top_k > 0 and kept_n > top_k:
-            kept_n = _keep_largest(acc, cols, kept_n, top_k)
+            kept_n = _keep_largest(acc, cols, kept_n, top_k, scratch, ties)
         kept = 0.0
         for c in range(kept_n):
             kept += acc[cols[c]]
