@@ -317,3 +317,23 @@ def test_keep_largest_matches_a_stable_sort_with_ties() -> None:
         kept = _keep_largest(acc.copy(), work, n, k, np.empty(n), np.empty(n, np.int64))
         assert kept == k, trial
         assert sorted(work[:kept].tolist()) == sorted(order), trial
+
+
+def test_distance_cache_sees_arrays_changed_in_place() -> None:
+    cnn, geo, entropy, shape, _ = _table(20)
+    labels = np.arange(20)
+    config = MclConfig()
+    cache = DistanceCache()
+    cache.distances(labels, DistanceInputs.build(cnn, geo, entropy, config, shape))
+    cnn[3] = _unit(np.ones((1, 64)))[0]  # the caller reuses its buffer
+    inputs = DistanceInputs.build(cnn, geo, entropy, config, shape)
+    d = cache.distances(labels, inputs)
+    assert cache.recomputed_rows == 1
+    np.testing.assert_array_equal(d, inputs.rows(np.arange(20)))
+
+
+def test_sparse_mcl_on_a_dense_knn_graph() -> None:
+    cnn, geo, entropy, shape, _ = _table(120, seed=5)
+    dense = cluster_segments(cnn, geo, entropy, MclConfig(knn=None, prune_top_k=None), shape)
+    full_knn = cluster_segments(cnn, geo, entropy, MclConfig(knn=500, prune_top_k=None), shape)
+    np.testing.assert_array_equal(dense.assignment, full_knn.assignment)

@@ -286,8 +286,10 @@ class DistanceInputs:
         blend = config.mode == "full" and config.weighting == "distances"
         if config.mode == "full" and config.weighting == "features":
             cnn, geo, c = (1.0 - w)[:, None] * cnn, w[:, None] * geo, w[:, None] * c
+        # Own copies: DistanceCache compares later frames with these rows, so a caller that
+        # changes its arrays in place must not change them too.
         return cls(
-            np.ascontiguousarray(cnn), np.ascontiguousarray(geo), np.ascontiguousarray(c), w,
+            np.array(cnn, order="C"), np.array(geo, order="C"), np.array(c, order="C"), w,
             coef, blend,
         )  # fmt: skip
 
@@ -436,7 +438,11 @@ class DistanceCache:
         self.recomputed_rows = 0
 
     def distances(self, labels: np.ndarray, inputs: DistanceInputs) -> np.ndarray:
-        """(L, L) distances of ``inputs`` whose rows belong to (L,) unique ``labels``."""
+        """(L, L) distances of ``inputs`` whose rows belong to (L,) unique ``labels``.
+
+        The result is the cache's own matrix, valid until the next call (which may update it in
+        place); copy it to keep it.
+        """
         labels = np.asarray(labels, dtype=np.int64)
         old = self._inputs
         changed = np.arange(labels.size)
@@ -739,11 +745,13 @@ def _sparse_mcl_step(indptr, indices, data, inflation, threshold, top_k):
     max |T' - T|.
     """
     n = indptr.shape[0] - 1
-    bound = 0
+    bound = 0  # entries the expansion can produce: per row at most n (a dense graph: n^2)
     for i in range(n):
+        row_bound = 0
         for p in range(indptr[i], indptr[i + 1]):
             k = indices[p]
-            bound += indptr[k + 1] - indptr[k]
+            row_bound += indptr[k + 1] - indptr[k]
+        bound += min(row_bound, n)
     out_ptr = np.zeros(n + 1, dtype=np.int64)
     out_idx = np.empty(bound, dtype=np.int64)
     out_val = np.empty(bound)
