@@ -330,23 +330,20 @@ def update_from_messages(
     return True
 
 
-def segment_centroids(snapshot: MapSnapshot, min_points: int = 20) -> tuple[np.ndarray, ...]:
-    """Centroid of each segment label of the map with at least ``min_points`` voxels.
-
-    Returns:
-        (labels (K,) uint32, centroids (K, 3) float32 metres, cluster (K,) uint32 = the cluster id
-        of the segment's voxels that most of them carry).
-    """
+def segment_stats(snapshot: MapSnapshot) -> tuple[np.ndarray, ...]:
+    """Per segment label > 0 of the map: (labels (K,) uint32, voxel counts (K,) int64,
+    centroids (K, 3) float32 metres, cluster (K,) uint32 = the cluster id most of the segment's
+    voxels carry, ties to the smaller id)."""
     keep = snapshot.segment > 0
     seg = snapshot.segment[keep]
     if seg.size == 0:
-        return np.zeros(0, np.uint32), np.zeros((0, 3), np.float32), np.zeros(0, np.uint32)
+        z = np.zeros(0, np.uint32)
+        return z, np.zeros(0, np.int64), np.zeros((0, 3), np.float32), z
     labels, inverse, counts = np.unique(seg, return_inverse=True, return_counts=True)
     sums = np.zeros((labels.shape[0], 3), np.float64)
     np.add.at(sums, inverse, snapshot.positions[keep].astype(np.float64))
     centroids = (sums / counts[:, None]).astype(np.float32)
-    # Majority cluster per segment: count (segment, cluster) pairs, keep the most frequent
-    # (ties: the smaller cluster id).
+    # Majority cluster per segment: count (segment, cluster) pairs, keep the most frequent.
     pair = (inverse.astype(np.int64) << 32) | snapshot.cluster[keep].astype(np.int64)
     uniq, run_counts = np.unique(pair, return_counts=True)
     seg_of, clus_of = uniq >> 32, uniq & 0xFFFFFFFF
@@ -354,8 +351,19 @@ def segment_centroids(snapshot: MapSnapshot, min_points: int = 20) -> tuple[np.n
     first = np.unique(seg_of[best], return_index=True)[1]
     cluster = np.zeros(labels.shape[0], np.uint32)
     cluster[seg_of[best[first]]] = clus_of[best[first]]
+    return labels.astype(np.uint32), counts.astype(np.int64), centroids, cluster
+
+
+def segment_centroids(snapshot: MapSnapshot, min_points: int = 20) -> tuple[np.ndarray, ...]:
+    """Centroid of each segment label of the map with at least ``min_points`` voxels.
+
+    Returns:
+        (labels (K,) uint32, centroids (K, 3) float32 metres, cluster (K,) uint32 = the cluster id
+        of the segment's voxels that most of them carry).
+    """
+    labels, counts, centroids, cluster = segment_stats(snapshot)
     big = counts >= min_points
-    return labels[big].astype(np.uint32), centroids[big], cluster[big]
+    return labels[big], centroids[big], cluster[big]
 
 
 # -- colours shared by the viewer and the exporter -------------------------------------------

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import rerun as rr
 
-from inseg_log.replayer.map_points import MapSnapshot, voxel_keys
+from inseg_log.replayer.map_points import MapSnapshot, segment_stats, voxel_keys
 
 _HASH_MUL = np.uint64(0x9E3779B97F4A7C15)
 
@@ -134,34 +134,13 @@ class MapLabels:
     texts: list[str]
 
 
-def _segment_stats(snapshot: MapSnapshot) -> tuple[np.ndarray, ...]:
-    """Per segment label > 0: (labels, voxel counts, centroids (K, 3), majority cluster)."""
-    keep = snapshot.segment > 0
-    seg = snapshot.segment[keep]
-    if seg.size == 0:
-        z = np.zeros(0, np.uint32)
-        return z, np.zeros(0, np.int64), np.zeros((0, 3), np.float32), z
-    labels, inverse, counts = np.unique(seg, return_inverse=True, return_counts=True)
-    sums = np.zeros((labels.shape[0], 3), np.float64)
-    np.add.at(sums, inverse, snapshot.positions[keep].astype(np.float64))
-    centroids = (sums / counts[:, None]).astype(np.float32)
-    pair = (inverse.astype(np.int64) << 32) | snapshot.cluster[keep].astype(np.int64)
-    uniq, run_counts = np.unique(pair, return_counts=True)
-    seg_of, clus_of = uniq >> 32, uniq & 0xFFFFFFFF
-    best = np.lexsort((clus_of, -run_counts, seg_of))
-    first = np.unique(seg_of[best], return_index=True)[1]
-    cluster = np.zeros(labels.shape[0], np.uint32)
-    cluster[seg_of[best[first]]] = clus_of[best[first]]
-    return labels.astype(np.uint32), counts.astype(np.int64), centroids, cluster
-
-
 def cluster_labels(snapshot: MapSnapshot, budget: int, min_points: int = 20) -> MapLabels:
     """One label per cluster, at the centroid of its largest segment (by voxels).
 
     Only segments with at least ``min_points`` voxels count; clusters are ranked by their total
     voxels and the ``budget`` largest are labelled (ties: smaller cluster id first).
     """
-    labels, counts, centroids, cluster = _segment_stats(snapshot)
+    labels, counts, centroids, cluster = segment_stats(snapshot)
     big = (counts >= min_points) & (cluster > 0)
     labels, counts, centroids, cluster = labels[big], counts[big], centroids[big], cluster[big]
     if labels.size == 0:
@@ -180,7 +159,7 @@ def cluster_labels(snapshot: MapSnapshot, budget: int, min_points: int = 20) -> 
 
 def segment_labels(snapshot: MapSnapshot, budget: int, min_points: int = 20) -> MapLabels:
     """One label per segment (its centroid, "segment S / cluster C"), the ``budget`` largest."""
-    labels, counts, centroids, cluster = _segment_stats(snapshot)
+    labels, counts, centroids, cluster = segment_stats(snapshot)
     big = counts >= min_points
     labels, counts, centroids, cluster = labels[big], counts[big], centroids[big], cluster[big]
     rank = np.lexsort((labels, -counts))[:budget]
