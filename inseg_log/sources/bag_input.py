@@ -54,6 +54,7 @@ from inseg_log.frame import Frame, Intrinsics
 from inseg_log.sources.datasets import fit_intrinsics, intrinsics_dict
 from inseg_log.sources.depth_registration import register_depth
 from inseg_log.sources.errors import SourceError
+from inseg_log.sources.indexed import IndexedFileSource
 from inseg_log.sources.mcap_input import (
     _Edge,
     decode_image_bytes,
@@ -238,7 +239,7 @@ def _bag_errors(path: Path) -> Iterator[None]:
         ) from None
 
 
-class BagSource:
+class BagSource(IndexedFileSource):
     """RGB-D frames from a ROS 1 or ROS 2 bag; see the module docstring.
 
     Args:
@@ -787,19 +788,6 @@ class BagSource:
             gt_pose=None if pose is None else pose.copy(),
             extras={"log_time_ns": color_ref.log_time, "depth_stamp_ns": depth_ref.stamp_ns},
         )
-
-    def frame(self, i: int) -> Frame:
-        """The ``i``-th frame (0-based; negative indices count from the end)."""
-        n = len(self)
-        if not -n <= i < n:
-            raise IndexError(f"frame {i} out of range for a sequence of {n} frames")
-        with self._open() as reader:
-            return self._load(reader, i % n)
-
-    def __iter__(self) -> Iterator[Frame]:
-        with self._open() as reader:
-            for i in range(len(self)):
-                yield self._load(reader, i)
 
     def describe(self) -> dict[str, object]:
         """JSON-able summary of the bag and the choices made reading it."""

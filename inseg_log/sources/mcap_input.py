@@ -54,6 +54,7 @@ from inseg_log.sources.datasets import (
     pose_from_translation_quaternion,
 )
 from inseg_log.sources.errors import SourceError
+from inseg_log.sources.indexed import IndexedFileSource
 from inseg_log.sources.resize import DEFAULT_HEIGHT, DEFAULT_WIDTH, FrameResizer, clean_depth
 
 COLOR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8")
@@ -259,7 +260,7 @@ def _best(candidates: list[TopicInfo], score: Any) -> TopicInfo | None:
 # --------------------------------------------------------------------------- base reader
 
 
-class _McapSource:
+class _McapSource(IndexedFileSource):
     """Shared indexing, pairing, pose and frame assembly for the two MCAP flavours."""
 
     kind: ClassVar[str]
@@ -656,19 +657,6 @@ class _McapSource:
                 "depth_stamp_ns": depth_ref.stamp_ns,
             },
         )
-
-    def frame(self, i: int) -> Frame:
-        """The ``i``-th frame (0-based; negative indices count from the end)."""
-        n = len(self)
-        if not -n <= i < n:
-            raise IndexError(f"frame {i} out of range for a sequence of {n} frames")
-        with self._open() as reader:
-            return self._load(reader, i % n)
-
-    def __iter__(self) -> Iterator[Frame]:
-        with self._open() as reader:
-            for i in range(len(self)):
-                yield self._load(reader, i)
 
     def describe(self) -> dict[str, object]:
         """JSON-able summary of the recording and the choices made reading it."""
