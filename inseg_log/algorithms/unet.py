@@ -23,8 +23,12 @@ Architecture (sized for CPU speed at 320x240, see ``tests/bench_unet.py``):
   logits are exactly "the classifier applied to the returned features".
 
 Input normalisation is fixed inside the model: ``forward`` takes RGB in [0, 255] as float and
-subtracts/divides the ImageNet mean/std (times 255). Inputs whose size is not a multiple of the
-total stride are replicate-padded and the outputs cropped back.
+subtracts/divides the ImageNet mean/std (times 255). With ``geometry="normal_depth"`` four more
+input channels follow the RGB ones (``geometry_input``): the camera-frame unit normal of the
+pixel and its depth in metres divided by ``DEPTH_SCALE_M``, all zero where the depth is missing.
+Geometry does not depend on texture, lighting or white balance, which is what differs most
+between the synthetic training rooms and real cameras (issue 13). Inputs whose size is not a
+multiple of the total stride are replicate-padded and the outputs cropped back.
 
 Determinism: on CPU with a fixed ``torch.get_num_threads()`` the forward pass is bit-identical run
 to run (tested in ``tests/test_unet.py``). ``torch.use_deterministic_algorithms(True)`` does not
@@ -51,6 +55,35 @@ CHECKPOINT_FORMAT = 1
 
 _IMAGENET_MEAN_255 = (0.485 * 255.0, 0.456 * 255.0, 0.406 * 255.0)
 _IMAGENET_STD_255 = (0.229 * 255.0, 0.224 * 255.0, 0.225 * 255.0)
+#: Input channels each ``UNetConfig.geometry`` adds after RGB.
+GEOMETRY_CHANNELS = {"none": 0, "normal_depth": 4}
+#: Depth (m) is divided by this for the network input (indoor depth is 0.5-5 m).
+DEPTH_SCALE_M = 4.0
+
+
+def geometry_input(normal: np.ndarray, depth: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """The network's ``normal_depth`` input channels of one frame.
+
+    Args:
+        normal: (H, W, 3) float32 camera-frame unit normals (x right, y down, z forward), as
+            ``/surface/maps`` and ``slam_icp.vertex_normal_maps`` give them.
+        depth: (H, W) float depth in metres along the optical axis (0 = missing).
+        valid: (H, W) bool, True where the normal is defined.
+
+    Returns:
+        (H, W, 4) float32: normal x, y, z and depth / ``DEPTH_SCALE_M``; all four are 0 where
+        ``valid`` is False.
+    """
+    if normal.shape[:2] != depth.shape or valid.shape != depth.shape or normal.shape[2:] != (3,):
+        raise ValueError(
+            f"normal (H, W, 3), depth and valid (H, W) must agree, got {normal.shape}, "
+            f"{depth.shape}, {valid.shape}"
+        )
+    out = np.empty((*depth.shape, 4), np.float32)
+    out[..., :3] = normal
+    out[..., 3] = depth * np.float32(1.0 / DEPTH_SCALE_M)
+    out[~valid] = 0.0
+    return out
 
 
 class UNetConfig(BaseModel):
@@ -71,6 +104,11 @@ class UNetConfig(BaseModel):
     feature_dim: int = Field(
         default=64, gt=0, description="Channels S of the deep feature map (paper: 64)."
     )
+    geometry: Literal["none", "normal_depth"] = Field(
+        default="none",
+        description="extra inputs after RGB: 'normal_depth' = camera-frame normal (3) and "
+        "depth / DEPTH_SCALE_M (1), zeros where the depth is missing (see geometry_input)",
+    )
 
     @field_validator("channels")
     @classmethod
@@ -80,6 +118,16 @@ class UNetConfig(BaseModel):
         if any(c <= 0 for c in value):
             raise ValueError(f"channels must be positive, got {value}")
         return value
+
+    @property
+    def geometry_channels(self) -> int:
+        """Input channels after the 3 RGB ones."""
+        return GEOMETRY_CHANNELS[self.geometry]
+
+    @property
+    def in_channels(self) -> int:
+        """Input channels of ``UNet.forward``."""
+        return 3 + self.geometry_channels
 
     @property
     def total_stride(self) -> int:
@@ -110,7 +158,8 @@ class UNet(nn.Module):
         self.register_buffer(
             "inv_std", 1.0 / torch.tensor(_IMAGENET_STD_255).view(1, 3, 1, 1), persistent=False
         )
-        stem = _conv_bn_relu(3, ch[0], 3, self.config.stem_stride) + _conv_bn_relu(ch[0], ch[0])
+        stem = _conv_bn_relu(self.config.in_channels, ch[0], 3, self.config.stem_stride)
+        stem += _conv_bn_relu(ch[0], ch[0])
         self.encoder = nn.ModuleList([nn.Sequential(*stem)])
         for i in range(1, len(ch)):
             self.encoder.append(
@@ -132,10 +181,11 @@ class UNet(nn.Module):
     def forward(
         self, x: torch.Tensor, full_resolution_features: bool = True
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Segment a batch of RGB images.
+        """Segment a batch of RGB(-D) images.
 
         Args:
-            x: (B, 3, H, W) float RGB with values in [0, 255] (not normalised).
+            x: (B, C, H, W) float, C = ``config.in_channels``: RGB with values in [0, 255] (not
+                normalised), then the ``geometry_input`` channels if the network has them.
             full_resolution_features: upsample the features to (H, W); False returns them at
                 the resolution they are computed at, (ceil(H / s), ceil(W / s)) with
                 s = ``stem_stride`` (the logits are always upsampled).
@@ -145,12 +195,16 @@ class UNet(nn.Module):
             features: (B, feature_dim, H, W) float deep features F^CNN_t(u) (eq. 8), the input of
             the 1x1 classifier (non-negative: they follow a ReLU).
         """
-        if x.ndim != 4 or x.shape[1] != 3:
-            raise ValueError(f"expected input of shape (B, 3, H, W), got {tuple(x.shape)}")
+        c = self.config.in_channels
+        if x.ndim != 4 or x.shape[1] != c:
+            raise ValueError(f"expected input of shape (B, {c}, H, W), got {tuple(x.shape)}")
         height, width = x.shape[-2:]
         stride = self.config.total_stride
         pad_h, pad_w = (-height) % stride, (-width) % stride
-        x = (x - self.mean) * self.inv_std
+        if c == 3:
+            x = (x - self.mean) * self.inv_std
+        else:
+            x = torch.cat([(x[:, :3] - self.mean) * self.inv_std, x[:, 3:]], dim=1)
         if pad_h or pad_w:
             x = F.pad(x, (0, pad_w, 0, pad_h), mode="replicate")
         skips: list[torch.Tensor] = []
@@ -262,7 +316,10 @@ class SegmentationNetwork:
         return self.model.config
 
     def predict(
-        self, color: np.ndarray, full_resolution_features: bool = True
+        self,
+        color: np.ndarray,
+        full_resolution_features: bool = True,
+        geometry: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Per-pixel class probabilities and deep features of one frame (paper eqs. 8-9 inputs).
 
@@ -270,17 +327,15 @@ class SegmentationNetwork:
             color: (H, W, 3) uint8 RGB image (any size; 320x240 is the processing resolution).
             full_resolution_features: False returns the features at the resolution the network
                 computes them (1/``stem_stride``), saving the 64-channel upsampling.
+            geometry: (H, W, G) float32 ``geometry_input`` channels; required when the network
+                has geometry inputs (G = ``config.geometry_channels``), ignored otherwise.
 
         Returns:
             probs: (n_classes, H, W) float32 softmax over ``TRAINED_CLASSES`` (sums to 1 per pixel).
             features: (feature_dim, H, W) float32 deep feature map F^CNN_t (or at 1/stride).
         """
-        if color.ndim != 3 or color.shape[2] != 3 or color.dtype != np.uint8:
-            raise ValueError(
-                f"color must be (H, W, 3) uint8 RGB, got shape {color.shape} dtype {color.dtype}"
-            )
-        x = torch.from_numpy(np.ascontiguousarray(color)).to(self.device)
-        x = x.permute(2, 0, 1).unsqueeze(0).float().contiguous(memory_format=torch.channels_last)
+        x = torch.from_numpy(network_input(color, geometry, self.config)).to(self.device)
+        x = x.unsqueeze(0).contiguous(memory_format=torch.channels_last)
         with torch.inference_mode():
             logits, features = self.model(x, full_resolution_features)
             probs = torch.softmax(logits[0], dim=0)
@@ -288,3 +343,44 @@ class SegmentationNetwork:
             np.ascontiguousarray(probs.cpu().numpy(), dtype=np.float32),
             np.ascontiguousarray(features[0].cpu().numpy(), dtype=np.float32),
         )
+
+
+def network_input(color: np.ndarray, geometry: np.ndarray | None, config: UNetConfig) -> np.ndarray:
+    """The (C, H, W) float32 input of one frame: RGB in [0, 255], then the geometry channels.
+
+    Raises ValueError for a wrong colour image or a missing or mis-sized geometry input."""
+    if color.ndim != 3 or color.shape[2] != 3 or color.dtype != np.uint8:
+        raise ValueError(
+            f"color must be (H, W, 3) uint8 RGB, got shape {color.shape} dtype {color.dtype}"
+        )
+    g = config.geometry_channels
+    if g == 0:
+        return np.ascontiguousarray(color.transpose(2, 0, 1), dtype=np.float32)
+    if geometry is None:
+        raise ValueError(f"this network needs {config.geometry} inputs (depth) besides colour")
+    if geometry.shape != (*color.shape[:2], g):
+        raise ValueError(
+            f"geometry must be {(*color.shape[:2], g)} for this frame, got {geometry.shape}"
+        )
+    out = np.empty((3 + g, *color.shape[:2]), np.float32)
+    out[:3] = color.transpose(2, 0, 1)
+    out[3:] = geometry.transpose(2, 0, 1)
+    return out
+
+
+def add_geometry_inputs(model: UNet, geometry: str = "normal_depth") -> UNet:
+    """A copy of an RGB ``model`` with ``geometry`` input channels whose stem weights are zero,
+    so it computes exactly what ``model`` computes until it is trained (fine-tuning start)."""
+    if model.config.geometry != "none":
+        raise ValueError(f"the network already has {model.config.geometry} inputs")
+    config = model.config.model_copy(update={"geometry": geometry})
+    out = UNet(config)
+    state = {k: v.clone() for k, v in model.state_dict().items()}
+    key = "encoder.0.0.weight"
+    weight = state[key]
+    extra = torch.zeros(
+        (weight.shape[0], config.geometry_channels, *tuple(weight.shape[2:])), dtype=weight.dtype
+    )
+    state[key] = torch.cat([weight, extra], dim=1)
+    out.load_state_dict(state)
+    return out.train(model.training)

@@ -33,7 +33,13 @@ from typing import Any, Literal, Protocol
 import numpy as np
 import torch
 
-from inseg_log.algorithms.unet import SegmentationNetwork, UNet, file_sha256, load_checkpoint
+from inseg_log.algorithms.unet import (
+    SegmentationNetwork,
+    UNet,
+    file_sha256,
+    load_checkpoint,
+    network_input,
+)
 
 RuntimeName = Literal["auto", "onnxruntime", "torch"]
 DeviceName = Literal["auto", "cpu", "cuda"]
@@ -57,11 +63,19 @@ class UNetRuntime(Protocol):
         """Get ready for frames of this size (ONNX: export or load the graph)."""
         ...
 
+    @property
+    def geometry(self) -> str:
+        """The network's geometry inputs (``UNetConfig.geometry``): "none" or "normal_depth"."""
+        ...
+
     def predict(
-        self, color: np.ndarray, full_resolution_features: bool = True
+        self,
+        color: np.ndarray,
+        full_resolution_features: bool = True,
+        geometry: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """(probs (n_classes, H, W), features (S, h, w)) float32 of an (H, W, 3) uint8 RGB frame;
-        see ``SegmentationNetwork.predict``."""
+        """(probs (n_classes, H, W), features (S, h, w)) float32 of an (H, W, 3) uint8 RGB frame
+        and its (H, W, G) geometry channels; see ``SegmentationNetwork.predict``."""
         ...
 
 
@@ -85,17 +99,25 @@ class TorchUNetRuntime:
         self.checkpoint_sha256 = network.checkpoint_sha256
         self.note = note
 
+    @property
+    def geometry(self) -> str:
+        return self.network.config.geometry
+
     def prepare(self, height: int, width: int, full_resolution_features: bool) -> None:
         """Nothing to prepare (kept for the runtime interface)."""
 
     def predict(
-        self, color: np.ndarray, full_resolution_features: bool = True
+        self,
+        color: np.ndarray,
+        full_resolution_features: bool = True,
+        geometry: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        return self.network.predict(color, full_resolution_features)
+        return self.network.predict(color, full_resolution_features, geometry)
 
 
 class _Export(torch.nn.Module):
-    """The network as exported: RGB (1, 3, H, W) float in [0, 255] -> logits, features."""
+    """The network as exported: (1, C, H, W) float (RGB in [0, 255], then any geometry channels)
+    -> logits, features."""
 
     def __init__(self, model: UNet, full_resolution_features: bool) -> None:
         super().__init__()
@@ -106,13 +128,17 @@ class _Export(torch.nn.Module):
         return self.model(x, self.full)
 
 
+def _input_name(model: UNet) -> str:
+    return "rgb" if model.config.geometry == "none" else "rgb_geometry"
+
+
 def export_onnx(model: UNet, height: int, width: int, full_resolution_features: bool) -> bytes:
     """The ONNX graph (bytes) of ``model`` for one (height, width) frame size.
 
     Uses torch's TorchScript-based exporter (needs the ``onnx`` package; fast, static shapes),
     else the ``torch.export``-based one (also needs ``onnxscript``)."""
     wrapper = _Export(model.eval(), full_resolution_features)
-    example = torch.zeros(1, 3, height, width)
+    example = torch.zeros(1, model.config.in_channels, height, width)
     errors = []
     for dynamo in (False, True):
         buffer = io.BytesIO()
@@ -123,7 +149,7 @@ def export_onnx(model: UNet, height: int, width: int, full_resolution_features: 
                     wrapper,
                     (example,),
                     buffer,
-                    input_names=["rgb"],
+                    input_names=[_input_name(model)],
                     output_names=["logits", "features"],
                     opset_version=OPSET if not dynamo else max(OPSET, 18),
                     dynamo=dynamo,
@@ -215,17 +241,20 @@ class OnnxUNetRuntime:
         """Export (or load from the cache) the graph of one frame size now, not on a frame."""
         self._session(height, width, full_resolution_features)
 
+    @property
+    def geometry(self) -> str:
+        return self.model.config.geometry
+
     def predict(
-        self, color: np.ndarray, full_resolution_features: bool = True
+        self,
+        color: np.ndarray,
+        full_resolution_features: bool = True,
+        geometry: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        if color.ndim != 3 or color.shape[2] != 3 or color.dtype != np.uint8:
-            raise ValueError(
-                f"color must be (H, W, 3) uint8 RGB, got shape {color.shape} dtype {color.dtype}"
-            )
+        x = network_input(color, geometry, self.model.config)[None]
         height, width = color.shape[:2]
         session = self._session(height, width, full_resolution_features)
-        x = np.ascontiguousarray(color.transpose(2, 0, 1), dtype=np.float32)[None]
-        logits, features = session.run(None, {"rgb": x})
+        logits, features = session.run(None, {_input_name(self.model): x})
         with torch.inference_mode():
             probs = torch.softmax(torch.from_numpy(logits[0]), dim=0).numpy()
         return (

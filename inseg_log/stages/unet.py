@@ -3,6 +3,8 @@
 The full-resolution outputs stay in memory (``/unet/outputs`` is never recorded: 20 MB a frame);
 the recorded ``/unet/prediction`` is the argmax class id image. Replaying a later stage re-runs
 this one from the camera channels (it is stateless and deterministic for a fixed thread count).
+A network with geometry inputs (``UNetConfig.geometry``, e.g. the shipped one) also reads the
+frame's normals and depth from ``/surface/maps``.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import numpy as np
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from pydantic import Field
 
+from inseg_log.algorithms.unet import geometry_input
 from inseg_log.arrays import header, pack_array, pack_image
 from inseg_log.camera import COLOR, color_of
 from inseg_log.classes import CLASS_ID, TRAINED_CLASSES
@@ -23,6 +26,7 @@ from inseg_log.config_model import StrictModel
 from inseg_log.errors import ConfigError
 from inseg_log.schemas.inseg.v1.learning_pb2 import NetworkOutputs
 from inseg_log.stage import Channel, FrameContext, Record, Stage
+from inseg_log.stages.surface import MAPS, surface_arrays
 
 OUTPUTS = "/unet/outputs"
 PREDICTION = "/unet/prediction"
@@ -76,6 +80,8 @@ class UNetStage(Stage):
     summary = "U-Net softmax over the 9 trained classes and the 64-d feature map"
     config_model = UNetStageConfig
     inputs = (COLOR,)
+    #: read when the network has geometry inputs (a run without the surface stage cannot use one)
+    optional_inputs = (MAPS,)
     outputs = (
         Channel(OUTPUTS, NetworkOutput, record=Record.NEVER, doc="probs and features, in memory"),
         Channel(
@@ -112,8 +118,17 @@ class UNetStage(Stage):
         run.extras["unet_runtime"] = runtime_description(self.network)
 
     def step(self, frame: FrameContext, inputs: Mapping[str, Any]) -> dict[str, Any]:
+        geometry = None
+        if self.network.geometry != "none":
+            if MAPS not in inputs:
+                raise ConfigError(
+                    f"unet: the network needs {self.network.geometry} inputs from the surface "
+                    "stage, which this run does not include"
+                )
+            vertex, normal, valid = surface_arrays(inputs[MAPS])
+            geometry = geometry_input(normal, vertex[..., 2], valid)
         probs, features = self.network.predict(
-            np.array(color_of(inputs)), self.config.full_resolution_features
+            np.array(color_of(inputs)), self.config.full_resolution_features, geometry
         )
         prediction = TRAINED_CLASS_IDS[np.argmax(probs, axis=0)]
         out: dict[str, Any] = {

@@ -213,8 +213,11 @@ def _clutter(
     config: DomainRandomConfig,
     rng: np.random.Generator,
     bank: TextureBank | None,
+    geometry: np.ndarray | None = None,
 ) -> None:
-    """Paste textured blobs labelled ``objects`` on support surfaces (in place)."""
+    """Paste textured blobs labelled ``objects`` on support surfaces (in place). With
+    ``geometry`` (H, W, 4) each blob also becomes a surface nearer the camera (depth x 0.85-0.97)
+    with one random normal facing the camera, so a blob's geometry is not the floor's."""
     height, width = targets.shape
     count = int(rng.integers(config.clutter[0], config.clutter[1] + 1))
     if count == 0:
@@ -245,6 +248,11 @@ def _clutter(
         shade = 1.0 - 0.35 * (yy - yy.min()) / max(1.0, float(yy.max() - yy.min()))
         color[sel] = texture[sel] * shade[:, None] * np.float32(rng.uniform(0.5, 1.1))
         targets[sel] = _OBJECTS
+        if geometry is not None:
+            normal = np.array([*rng.uniform(-0.7, 0.7, 2), -1.0], np.float32)
+            seen = sel & (geometry[..., 3] > 0)
+            geometry[seen, :3] = normal / np.linalg.norm(normal)
+            geometry[seen, 3] *= np.float32(rng.uniform(0.85, 0.97))
 
 
 def _lighting(
@@ -343,9 +351,33 @@ def randomize(
         color (h, w, 3) uint8 RGB and targets (h, w) uint8 (clutter as ``objects``, borders
         ``IGNORE``).
     """
+    color, targets, _ = randomize_rgbd(color, targets, instance, None, rng, config, crop, bank)
+    return color, targets
+
+
+def randomize_rgbd(
+    color: np.ndarray,
+    targets: np.ndarray,
+    instance: np.ndarray,
+    geometry: np.ndarray | None,
+    rng: np.random.Generator,
+    config: DomainRandomConfig | None = None,
+    crop: tuple[int, int] | None = None,
+    bank: TextureBank | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``randomize`` with the frame's geometry channels carried along.
+
+    ``geometry`` is (H, W, 4) float32 ``unet.geometry_input`` channels (camera-frame normal,
+    depth / scale; zeros where missing), or None. It gets the same zoom (nearest neighbour, so
+    missing pixels stay missing), crop and horizontal flip as the colour (a flip negates the
+    normal's x); its noise and holes come from ``randomize_depth`` before the normals are
+    computed. Returns (color, targets, geometry or None) of the crop.
+    """
     config = config or DomainRandomConfig()
     if color.shape[:2] != targets.shape or instance.shape != targets.shape:
         raise ValueError("color, targets and instance must have the same height and width")
+    if geometry is not None and geometry.shape[:2] != targets.shape:
+        raise ValueError("geometry must have the frame's height and width")
     height, width = targets.shape
     cw, ch = crop if crop is not None else (width, height)
     scale = max(rng.uniform(*config.scale), cw / width, ch / height)
@@ -355,20 +387,29 @@ def randomize(
         color = cv2.resize(color, size, interpolation=interp)
         targets = cv2.resize(targets, size, interpolation=cv2.INTER_NEAREST)
         instance = cv2.resize(instance.astype(np.uint16), size, interpolation=cv2.INTER_NEAREST)
+        if geometry is not None:
+            geometry = cv2.resize(geometry, size, interpolation=cv2.INTER_NEAREST)
         height, width = targets.shape
     y0, x0 = int(rng.integers(0, height - ch + 1)), int(rng.integers(0, width - cw + 1))
     color = color[y0 : y0 + ch, x0 : x0 + cw].astype(np.float32) / 255.0
     targets = targets[y0 : y0 + ch, x0 : x0 + cw].copy()
     instance = instance[y0 : y0 + ch, x0 : x0 + cw]
+    if geometry is not None:
+        geometry = geometry[y0 : y0 + ch, x0 : x0 + cw].copy()
     if rng.random() >= config.p_rendered:
         color = _retexture(color, instance, config, rng, bank)
-        _clutter(color, targets, config, rng, bank)
+        _clutter(color, targets, config, rng, bank, geometry)
     color = _lighting(color, config, rng)
     _borders(color, targets, config, rng)
     out = _camera(color, config, rng)
     if config.hflip and rng.random() < 0.5:
         out, targets = out[:, ::-1], targets[:, ::-1]
-    return np.ascontiguousarray(out), np.ascontiguousarray(targets)
+        if geometry is not None:
+            geometry = geometry[:, ::-1].copy()
+            geometry[..., 0] *= -1.0
+    if geometry is not None:
+        geometry = np.ascontiguousarray(geometry)
+    return np.ascontiguousarray(out), np.ascontiguousarray(targets), geometry
 
 
 def randomize_depth(depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -238,6 +238,25 @@ def _read_source_frame(
     return data.color, _targets(data.gt_class, f"{frame.spec} frame {frame.index}")
 
 
+def read_labelled_geometry(
+    frame: LabelledFrame | SourceFrame, width: int, height: int
+) -> np.ndarray:
+    """(height, width, 4) float32 ``normal_depth`` network inputs of one frame (its depth and
+    intrinsics, see ``inseg_log.training.geometry``); ValueError (one line) without depth."""
+    from inseg_log.training.geometry import frame_geometry, read_depth_file
+
+    if isinstance(frame, SourceFrame):
+        from inseg_log.sources.errors import SourceError
+
+        try:
+            data = open_reader(frame.spec, width, height).frame(frame.index)
+        except SourceError as exc:
+            raise ValueError(str(exc)) from None
+        return frame_geometry(data.depth, data.intrinsics.matrix())
+    depth, k = read_depth_file(frame.color, width, height)
+    return frame_geometry(depth, k)
+
+
 class AugmentConfig(BaseModel):
     """Photometric and flip augmentation of training frames."""
 
@@ -270,7 +289,22 @@ def augment(
     Returns:
         color: (h, w, 3) float32 RGB in [0, 255]; targets: (h, w) uint8.
     """
+    color, targets, _ = augment_rgbd(color, targets, None, config, rng, crop)
+    return color, targets
+
+
+def augment_rgbd(
+    color: np.ndarray,
+    targets: np.ndarray,
+    geometry: np.ndarray | None,
+    config: AugmentConfig,
+    rng: np.random.Generator,
+    crop: tuple[int, int] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``augment`` with (H, W, 4) geometry channels (or None) given the same crop and flip."""
     height, width = targets.shape
+    x0 = y0 = 0
+    crop_w, crop_h = width, height
     if crop is not None:
         crop_w, crop_h = crop
         if crop_w > width or crop_h > height:
@@ -279,23 +313,30 @@ def augment(
         y0 = int(rng.integers(0, height - crop_h + 1))
         color = color[y0 : y0 + crop_h, x0 : x0 + crop_w]
         targets = targets[y0 : y0 + crop_h, x0 : x0 + crop_w]
-    if config.hflip and rng.random() < 0.5:
+    flip = config.hflip and rng.random() < 0.5
+    if flip:
         color, targets = color[:, ::-1], targets[:, ::-1]
+    if geometry is not None:
+        from inseg_log.training.geometry import crop_flip
+
+        geometry = crop_flip(geometry, y0, x0, crop_h, crop_w, flip)
     out = color.astype(np.float32)
     gain = 1.0 + rng.uniform(-config.brightness, config.brightness)
     contrast = 1.0 + rng.uniform(-config.contrast, config.contrast)
     channel = 1.0 + rng.uniform(-config.channel_gain, config.channel_gain, size=3)
     mean = out.mean()
     out = ((out - mean) * contrast + mean) * (gain * channel.astype(np.float32))
-    return np.clip(out, 0.0, 255.0), np.ascontiguousarray(targets)
+    return np.clip(out, 0.0, 255.0), np.ascontiguousarray(targets), geometry
 
 
 class LabelledFrameDataset:
     """Indexable labelled frames producing network-ready arrays.
 
-    ``dataset[i]`` (or ``dataset.item(i, epoch)``) returns ``(color (3, h, w) float32 RGB in
-    [0, 255], targets (h, w) int64)``. With ``augment=None`` frames are returned unchanged at
-    ``width`` x ``height``; otherwise augmented with a generator seeded by (seed, epoch, i).
+    ``dataset[i]`` (or ``dataset.item(i, epoch)``) returns ``(image (C, h, w) float32, targets
+    (h, w) int64)``: RGB in [0, 255] (C = 3), followed with ``geometry=True`` by the frame's
+    ``normal_depth`` channels (C = 7, from its depth and intrinsics). With ``augment=None``
+    frames are returned unchanged at ``width`` x ``height``; otherwise augmented with a
+    generator seeded by (seed, epoch, i).
     """
 
     def __init__(
@@ -306,6 +347,7 @@ class LabelledFrameDataset:
         augment_config: AugmentConfig | None = None,
         crop: tuple[int, int] | None = None,
         seed: int = 0,
+        geometry: bool = False,
     ) -> None:
         if not frames:
             raise ValueError("dataset has no labelled frames")
@@ -314,6 +356,7 @@ class LabelledFrameDataset:
         self.augment_config = augment_config
         self.crop = crop
         self.seed = seed
+        self.geometry = geometry
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -323,10 +366,16 @@ class LabelledFrameDataset:
 
     def item(self, index: int, epoch: int) -> tuple[np.ndarray, np.ndarray]:
         """Frame ``index`` as augmented in ``epoch`` (see class docstring for shapes)."""
-        color, targets = read_labelled_frame(self.frames[index], self.width, self.height)
+        frame = self.frames[index]
+        color, targets = read_labelled_frame(frame, self.width, self.height)
+        geometry = read_labelled_geometry(frame, self.width, self.height) if self.geometry else None
         if self.augment_config is None:
             image = color.astype(np.float32)
         else:
             rng = np.random.default_rng([self.seed, epoch, index])
-            image, targets = augment(color, targets, self.augment_config, rng, self.crop)
+            image, targets, geometry = augment_rgbd(
+                color, targets, geometry, self.augment_config, rng, self.crop
+            )
+        if geometry is not None:
+            image = np.concatenate([image, geometry], axis=2)
         return np.ascontiguousarray(image.transpose(2, 0, 1)), targets.astype(np.int64)

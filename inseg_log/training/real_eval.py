@@ -91,7 +91,8 @@ def mean_eval(confusion: np.ndarray) -> float:
 
 def evaluate(folders: list[Path], checkpoint: Path, width: int = 320, height: int = 240) -> dict:
     """Per-frame and pooled IoU and calibration of ``checkpoint`` on the labelled frames."""
-    from inseg_log.algorithms.unet import load_checkpoint
+    from inseg_log.algorithms.unet import load_checkpoint, network_input
+    from inseg_log.training.geometry import frame_geometry, read_depth_file
 
     torch.set_num_threads(1)
     model, ckpt = load_checkpoint(checkpoint)
@@ -105,7 +106,10 @@ def evaluate(folders: list[Path], checkpoint: Path, width: int = 320, height: in
             gt = cv2.imread(str(label_path), cv2.IMREAD_UNCHANGED)
             color = resize_color(np.ascontiguousarray(color), width, height)
             gt = resize_nearest(gt, width, height)
-            x = torch.from_numpy(color.astype(np.float32)).permute(2, 0, 1)[None]
+            geometry = None
+            if model.config.geometry != "none":
+                geometry = frame_geometry(*read_depth_file(color_path, width, height))
+            x = torch.from_numpy(network_input(color, geometry, model.config))[None]
             with torch.inference_mode():
                 logits = model(x)[0][0].permute(1, 2, 0).numpy()
             pred = _TRAINED_IDS[logits.argmax(2)]

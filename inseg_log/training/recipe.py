@@ -13,7 +13,15 @@ After training, a softmax temperature is fitted on the clean + dr validation pix
 Usage::
 
     python -m inseg_log.training.recipe --train /tmp/train --val /tmp/val -o unet.pt \
-        --steps 1600 [--init inseg_log/assets/unet_synthetic.pt] [--textures DIR]
+        --steps 1600 [--init inseg_log/assets/unet_synthetic.pt] [--textures DIR] \
+        [--geometry normal_depth]
+
+With ``--geometry normal_depth`` the network also sees each pixel's camera-frame normal and depth
+(``unet.geometry_input``, computed from the rendered depth exactly as the pipeline's surface
+stage computes it); an RGB ``--init`` checkpoint gets zero-initialised geometry weights
+(``unet.add_geometry_inputs``). Training depth gets real-sensor noise and holes
+(``augment.randomize_depth``, share ``--p-depth-noise``) and a global scale drawn log-uniformly
+in ``--depth-scale`` (synthetic rooms are smaller than real ones).
 """
 
 from __future__ import annotations
@@ -33,12 +41,19 @@ from inseg_log.algorithms.unet import (
     CHECKPOINT_FORMAT,
     UNet,
     UNetConfig,
+    add_geometry_inputs,
     file_sha256,
     load_checkpoint,
 )
 from inseg_log.classes import TRAINED_CLASSES
-from inseg_log.training.augment import DomainRandomConfig, TextureBank, randomize
+from inseg_log.training.augment import (
+    DomainRandomConfig,
+    TextureBank,
+    randomize_depth,
+    randomize_rgbd,
+)
 from inseg_log.training.dataset import class_ids_to_targets, sequence_seed
+from inseg_log.training.geometry import frame_geometry
 from inseg_log.training.train import (
     confusion_matrix,
     inverse_sqrt_weights,
@@ -65,6 +80,19 @@ def read_frame(color_path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.ascontiguousarray(color), class_ids_to_targets(cls), inst
 
 
+def read_depth(color_path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) float32 depth in metres (0 = missing) and the (3, 3) camera matrix of a frame."""
+    raw = cv2.imread(str(color_path).replace(".color.", ".depth."), cv2.IMREAD_UNCHANGED)
+    k = np.loadtxt(color_path.parent / "camera-intrinsics.txt")
+    return raw.astype(np.float32) * np.float32(1e-3), k
+
+
+def network_item(color: np.ndarray, geometry: np.ndarray | None) -> np.ndarray:
+    """(H, W, C) float32 network input of one crop: RGB in [0, 255] (then geometry)."""
+    x = color.astype(np.float32)
+    return x if geometry is None else np.concatenate([x, geometry], axis=2)
+
+
 def _batch(images: list[np.ndarray], targets: list[np.ndarray]) -> tuple[torch.Tensor, ...]:
     x = torch.from_numpy(np.stack(images).astype(np.float32)).permute(0, 3, 1, 2)
     return x.contiguous(memory_format=torch.channels_last), torch.from_numpy(
@@ -73,15 +101,25 @@ def _batch(images: list[np.ndarray], targets: list[np.ndarray]) -> tuple[torch.T
 
 
 def validation_sets(
-    frames: list[Path], bank: TextureBank | None, config: DomainRandomConfig
+    frames: list[Path],
+    bank: TextureBank | None,
+    config: DomainRandomConfig,
+    geometry: bool = False,
 ) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
-    """``clean`` (as rendered) and ``dr`` (randomised with seeds (999, i), full frame) sets."""
+    """``clean`` (as rendered) and ``dr`` (randomised with seeds (999, i), full frame; depth
+    noise and holes too) sets of (network input (H, W, C), targets) items."""
     clean, dr = [], []
     for i, path in enumerate(frames):
         color, targets, inst = read_frame(path)
-        clean.append((color, targets))
-        dr.append(randomize(color, targets, inst, np.random.default_rng([999, i]), config,
-                            None, bank))  # fmt: skip
+        rng = np.random.default_rng([999, i])
+        geo = geo_dr = None
+        if geometry:
+            depth, k = read_depth(path)
+            geo = frame_geometry(depth, k)
+            geo_dr = frame_geometry(randomize_depth(depth, np.random.default_rng([998, i])), k)
+        clean.append((network_item(color, geo), targets))
+        c, t, g = randomize_rgbd(color, targets, inst, geo_dr, rng, config, None, bank)
+        dr.append((network_item(c, g), t))
     return {"clean": clean, "dr": dr}
 
 
@@ -162,13 +200,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--p-rendered", type=float, default=0.0,
                    help="share of crops that keep their rendered appearance (see augment.py)")
+    p.add_argument("--geometry", choices=("none", "normal_depth"), default=None,
+                   help="network geometry inputs (default: those of --init, else none)")
+    p.add_argument("--p-depth-noise", type=float, default=0.7,
+                   help="share of training crops whose depth gets sensor noise and holes")
+    p.add_argument("--depth-scale", type=float, nargs=2, default=(0.8, 2.0),
+                   help="range of the global depth scale (log-uniform) of training crops")
     p.add_argument("--calibrate-only", action="store_true",
                    help="only fit and fold the temperature of OUTPUT (a finished run)")
     args = p.parse_args(argv)
     if args.calibrate_only:
         bank = TextureBank.from_folder(args.textures) if args.textures else None
+        geometry = load_checkpoint(args.output)[0].config.geometry != "none"
         val = validation_sets(list_frames(args.val)[:: args.val_stride], bank,
-                              DomainRandomConfig())
+                              DomainRandomConfig(), geometry)
         print(f"temperature {calibrate(args.output, val):.3f}")
         return 0
     if args.train is None:
@@ -190,15 +235,20 @@ def main(argv: list[str] | None = None) -> int:
         t = read_frame(f)[1]
         counts += np.bincount(t.ravel(), minlength=256)[: len(counts)]
     weight = torch.from_numpy(inverse_sqrt_weights(counts, 10.0))
-    val = validation_sets(val_frames, bank, config)
     init_info = None
     if args.init is not None:
         model, init_ckpt = load_checkpoint(args.init)
         model.train()
         init_info = {"sha256": file_sha256(args.init), "data": init_ckpt.get("data"),
                      "train_config": init_ckpt.get("train_config")}  # fmt: skip
+        if args.geometry not in (None, model.config.geometry):
+            if model.config.geometry != "none":
+                raise SystemExit(f"--init has {model.config.geometry} inputs, not {args.geometry}")
+            model = add_geometry_inputs(model, args.geometry).train()
     else:
-        model = UNet(UNetConfig())
+        model = UNet(UNetConfig(geometry=args.geometry or "none"))
+    use_geometry = model.config.geometry != "none"
+    val = validation_sets(val_frames, bank, config, use_geometry)
     model = model.to(memory_format=torch.channels_last)
     optimiser = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
     warmup = max(1, args.steps // 20)
@@ -215,6 +265,9 @@ def main(argv: list[str] | None = None) -> int:
             "crop": list(args.crop), "lr": args.lr, "seed": args.seed,
             "init": str(args.init) if args.init else None,
             "textures": str(args.textures) if args.textures else None,
+            "geometry": model.config.geometry,
+            "p_depth_noise": args.p_depth_noise if use_geometry else None,
+            "depth_scale": list(args.depth_scale) if use_geometry else None,
         },
         "augment": train_config.model_dump(mode="json"),
         "data": {
@@ -240,8 +293,16 @@ def main(argv: list[str] | None = None) -> int:
             index = int(order[step * args.batch + k])
             color, tg, inst = read_frame(train_frames[index])
             rng = np.random.default_rng([args.seed, step, k])
-            c, t = randomize(color, tg, inst, rng, train_config, tuple(args.crop), bank)
-            images.append(c)
+            geo = None
+            if use_geometry:
+                depth, kmat = read_depth(train_frames[index])
+                if rng.random() < args.p_depth_noise:
+                    depth = randomize_depth(depth, rng)
+                geo = frame_geometry(depth, kmat)
+                geo[..., 3] *= np.float32(np.exp(rng.uniform(*np.log(args.depth_scale))))
+            c, t, g = randomize_rgbd(color, tg, inst, geo, rng, train_config, tuple(args.crop),
+                                     bank)  # fmt: skip
+            images.append(network_item(c, g))
             targets.append(t)
         x, t = _batch(images, targets)
         logits, _ = model(x)

@@ -331,13 +331,18 @@ def train(
     crop = None
     if config.crop_width is not None and config.crop_height is not None:
         crop = (config.crop_width, config.crop_height)
+    geometry = _network_geometry(config) != "none"
     train_set = LabelledFrameDataset(
-        train_frames, config.width, config.height, config.augment, crop, config.seed
+        train_frames, config.width, config.height, config.augment, crop, config.seed, geometry
     )
     if config.max_val_frames is not None and len(val_frames) > config.max_val_frames:
         keep = np.linspace(0, len(val_frames) - 1, config.max_val_frames).round().astype(int)
         val_frames = [val_frames[i] for i in keep]
-    val_set = LabelledFrameDataset(val_frames, config.width, config.height) if val_frames else None
+    val_set = (
+        LabelledFrameDataset(val_frames, config.width, config.height, geometry=geometry)
+        if val_frames
+        else None
+    )
     data: dict[str, Any] = {
         "train": describe_data(train_frames, config.train_dirs),
         "val": describe_data(val_frames, config.val_dirs or config.train_dirs),
@@ -454,6 +459,13 @@ def train(
         save_checkpoint(config.output, model, config, data, metrics)
         resume_path(config.output).unlink(missing_ok=True)
     return TrainResult(model=model, metrics=metrics, checkpoint=config.output, data=data)
+
+
+def _network_geometry(config: TrainConfig) -> str:
+    """The geometry inputs of the network trained (``--init``'s, else ``config.unet``'s)."""
+    if config.init is None:
+        return config.unet.geometry
+    return _init_from(config)[0].config.geometry
 
 
 def _init_from(config: TrainConfig) -> tuple[UNet, TrainConfig]:
