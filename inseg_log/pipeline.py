@@ -216,11 +216,14 @@ class Pipeline:
         return StageRun(outputs=outputs, wall_ms=wall_ms, cpu_ms=cpu_ms)
 
     # -- state -----------------------------------------------------------------------------
-    def snapshot_messages(self, frame: FrameContext) -> dict[str, StateSnapshot]:
-        """A StateSnapshot per stateful stage, holding its state after ``frame``."""
+    def snapshot_messages(
+        self, frame: FrameContext, states: Mapping[str, Mapping[str, Any]] | None = None
+    ) -> dict[str, StateSnapshot]:
+        """A StateSnapshot per stateful stage, holding its state after ``frame`` (``states``:
+        stage name -> its ``snapshot()`` when the caller already took them)."""
         messages = {}
         for stage in self.stateful_stages():
-            state = stage.snapshot()
+            state = stage.snapshot() if states is None else states[stage.name]
             messages[snapshot_topic(stage.name)] = StateSnapshot(
                 header=header(frame.index, frame.stamp_ns),
                 stage=stage.name,

@@ -108,6 +108,11 @@ def build_manifest(
     )
 
 
+#: Most processed frames between two restore points (see ``Recorder._rewind``): a frame that
+#: a stage cannot process re-runs at most this many frames; the inputs of as many are held.
+RESTORE_INTERVAL = 25
+
+
 class _Terminate(BaseException):
     """A stop requested by a signal while the recorder could not finish the frame."""
 
@@ -158,6 +163,12 @@ class Recorder:
         self.summary = RecordSummary(path=Path(out))
         self._lock = threading.Lock()
         self._processed_count = 0
+        #: State of every stateful stage before the frames of ``_since_restore`` (taken when a
+        #: snapshot is written, at most ``RESTORE_INTERVAL`` processed frames apart), and those
+        #: frames' contexts and inputs: a frame a stage cannot process rewinds to it and re-runs
+        #: them, instead of copying every stage's state before every frame.
+        self._restore_point: dict[str, dict[str, np.ndarray]] | None = None
+        self._since_restore: list[tuple[FrameContext, dict[str, Any]]] = []
         self._recorded_topics = {c.topic for c in self.pipeline.recorded_channels()}
         self._in_flight: FrameContext | None = None
         self._closed = False
@@ -206,24 +217,27 @@ class Recorder:
         """
         self._in_flight = ctx
         frame_t0 = time.perf_counter()
-        before = self._state_before_frame()
+        if self._restore_point is None:
+            self._restore_point, self._since_restore = self._stage_states(), []
         try:
             result = self.pipeline.process(ctx, inputs)
         except FrameSkipped as exc:
-            for stage in self.pipeline.stateful_stages():
-                stage.restore(before[stage.name])
+            self._rewind()
             self._in_flight = None
             self._write_status(ctx, processed=False, reason=f"stage {exc}"[:500])
             self.summary.failed_frames.append((ctx.index, str(exc)))
             return None
         recorded = self._recorded_topics
         self._processed_count += 1
+        self._since_restore.append((ctx, inputs))
         interval = self.config.recorder.snapshot_interval
-        snapshots = (
-            self.pipeline.snapshot_messages(ctx)
-            if interval and self._processed_count % interval == 0
-            else {}
-        )
+        snapshots = {}
+        if interval and self._processed_count % interval == 0:
+            states = self._stage_states()
+            snapshots = self.pipeline.snapshot_messages(ctx, states)
+            self._restore_point, self._since_restore = states, []
+        elif len(self._since_restore) >= RESTORE_INTERVAL:
+            self._restore_point, self._since_restore = self._stage_states(), []
         with self._lock:
             for topic, message in result.outputs().items():
                 if topic in recorded:
@@ -240,12 +254,13 @@ class Recorder:
         self.summary.frame_ms.append((time.perf_counter() - frame_t0) * 1e3)
         return result
 
-    def _state_before_frame(self) -> dict[str, dict[str, np.ndarray]]:
-        """Every stateful stage's state before a frame (restored when the frame is skipped).
+    def _stage_states(self) -> dict[str, dict[str, np.ndarray]]:
+        """Every stateful stage's state now (the restore point of ``_rewind``).
 
         ``Stage.snapshot`` returns arrays the stage does not modify afterwards (the shipped
         stages copy their state, as replay snapshots need); views into live state are copied
-        here. Cost: one snapshot per frame (~8 MB at 320x240 for SLAM + the label map).
+        here. Taken once per ``RESTORE_INTERVAL`` frames at most (a SLAM + label-map snapshot
+        of a grown map costs several ms; one per frame was ~7 ms of the recorder's CPU).
         """
         return {
             stage.name: {
@@ -254,6 +269,16 @@ class Recorder:
             }
             for stage in self.pipeline.stateful_stages()
         }
+
+    def _rewind(self) -> None:
+        """Put every stateful stage back to its state before the frame that just failed: restore
+        the restore point and re-run the frames processed since (stages are deterministic, so
+        this reproduces their state exactly; their outputs are not written again)."""
+        assert self._restore_point is not None
+        for stage in self.pipeline.stateful_stages():
+            stage.restore(self._restore_point[stage.name])
+        for ctx, inputs in self._since_restore:
+            self.pipeline.process(ctx, inputs)
 
     # -- running ---------------------------------------------------------------------------
     def _on_signal(self, signum: int, frame: Any) -> None:
