@@ -48,6 +48,34 @@ _PRIVATE = (
 )
 
 
+#: zstd level of the chunks written in this process. The ``mcap`` writer calls
+#: ``zstandard.compress(data)`` (level 3); level 1 costs ~2/3 of its CPU (7-Scenes frames:
+#: 4.5 instead of 6.6 ms a frame) for ~3 % larger files. Readers see ordinary zstd chunks.
+ZSTD_LEVEL = 1
+
+
+class _LevelledZstd:
+    """``zstandard`` with ``compress`` at ``ZSTD_LEVEL`` (every other attribute forwarded)."""
+
+    def __init__(self, module: Any) -> None:
+        self._module = module
+
+    def compress(self, data: bytes) -> bytes:
+        return self._module.compress(data, ZSTD_LEVEL)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._module, name)
+
+
+def _use_levelled_zstd() -> None:
+    """Make the ``mcap`` writer module compress at ``ZSTD_LEVEL`` (idempotent)."""
+    import mcap.writer as writer_module
+
+    zstd = getattr(writer_module, "zstandard", None)
+    if zstd is not None and not isinstance(zstd, _LevelledZstd):
+        writer_module.zstandard = _LevelledZstd(zstd)
+
+
 def group_of_topic(topic: str) -> str:
     """The chunk group of a topic: the topic itself (one open chunk per channel), so a replay
     reads only the chunks of the channels its stages read and copies all others whole, whatever
@@ -110,6 +138,7 @@ class GroupedWriter(McapWriter):
     ) -> None:
         kwargs["use_chunking"] = True
         kwargs["enable_data_crcs"] = False
+        _use_levelled_zstd()
         super().__init__(output, **kwargs)
         missing = [name for name in _PRIVATE if not hasattr(self, name)]
         if missing:  # pragma: no cover - another mcap version

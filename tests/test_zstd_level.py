@@ -1,0 +1,37 @@
+"""Recordings are written with zstd at ``mcap_chunks.ZSTD_LEVEL`` and read back unchanged."""
+
+from __future__ import annotations
+
+from io import BytesIO
+
+import numpy as np
+import zstandard
+from mcap.reader import make_reader
+from mcap.writer import CompressionType
+
+from inseg_log.mcap_chunks import ZSTD_LEVEL, GroupedWriter
+
+
+def test_chunks_are_zstd_at_the_chosen_level_and_decode_to_the_messages() -> None:
+    rng = np.random.default_rng(0)
+    payloads = [rng.integers(0, 4, 50_000, dtype=np.uint8).tobytes() for _ in range(3)]
+    out = BytesIO()
+    writer = GroupedWriter(out, compression=CompressionType.ZSTD, enable_crcs=True)
+    writer.start(profile="test")
+    schema = writer.register_schema("raw", "", b"")
+    channel = writer.register_channel("/raw", "raw", schema)
+    for i, data in enumerate(payloads):
+        writer.add_message(channel, log_time=i, data=data, publish_time=i, sequence=i)
+    writer.finish()
+    out.seek(0)
+    reader = make_reader(out)
+    got = [m.data for _, _, m in reader.iter_messages()]
+    assert got == payloads
+    (chunk,) = reader.get_summary().chunk_indexes
+    assert chunk.compression == "zstd"
+    # the chunk body is what zstd at ZSTD_LEVEL makes of the uncompressed chunk, not level 3
+    out.seek(chunk.chunk_start_offset + 9)
+    body = out.read(chunk.chunk_length - 9)
+    raw = zstandard.decompress(body[-chunk.compressed_size :], chunk.uncompressed_size)
+    assert chunk.compressed_size == len(zstandard.compress(raw, ZSTD_LEVEL))
+    assert ZSTD_LEVEL == 3 or chunk.compressed_size != len(zstandard.compress(raw, 3))
