@@ -256,21 +256,39 @@ def _most_coherent_unit_normals(
                 s0, s1, s2 = summed[y, x, 0], summed[y, x, 1], summed[y, x, 2]
                 coherence[y, x] = (s0 * s0 + s1 * s1 + s2 * s2) / (c * c)
     out = np.zeros((h, w, 3), dtype=np.float32)
+    one = np.float32(1.0)
+    # Scalars only in the loop (no array views per pixel: ~3x faster); candidates in the order
+    # centred, (-,-), (-,+), (+,-), (+,+), a later one winning only when strictly better.
     for y in range(h):
+        ya, yb = y - half, y + half
         for x in range(w):
             if not ok[y, x]:
                 continue
+            xa, xb = x - half, x + half
             by, bx = y, x
             b0, b1, b2 = summed[y, x, 0], summed[y, x, 1], summed[y, x, 2]
-            c = max(counts[y, x], np.float32(1.0))
+            c = max(counts[y, x], one)
             best = (b0 * b0 + b1 * b1 + b2 * b2) / (c * c)  # the centred box always competes
-            for j in range(4):
-                yy = y - half if j < 2 else y + half
-                xx = x - half if j % 2 == 0 else x + half
-                if 0 <= yy < h and 0 <= xx < w and coherence[yy, xx] > best:
-                    best = coherence[yy, xx]
-                    by, bx = yy, xx
-            _store_unit_facing_camera(out, ok, v, y, x, summed[by, bx])
+            if ya >= 0:
+                if xa >= 0 and coherence[ya, xa] > best:
+                    best, by, bx = coherence[ya, xa], ya, xa
+                if xb < w and coherence[ya, xb] > best:
+                    best, by, bx = coherence[ya, xb], ya, xb
+            if yb < h:
+                if xa >= 0 and coherence[yb, xa] > best:
+                    best, by, bx = coherence[yb, xa], yb, xa
+                if xb < w and coherence[yb, xb] > best:
+                    best, by, bx = coherence[yb, xb], yb, xb
+            n0, n1, n2 = summed[by, bx, 0], summed[by, bx, 1], summed[by, bx, 2]
+            norm = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+            if norm <= 1e-6:
+                ok[y, x] = False
+                continue
+            if n0 * v[y, x, 0] + n1 * v[y, x, 1] + n2 * v[y, x, 2] > 0:
+                norm = -norm
+            out[y, x, 0] = n0 / norm
+            out[y, x, 1] = n1 / norm
+            out[y, x, 2] = n2 / norm
     return out
 
 

@@ -35,7 +35,10 @@ def frame_descriptors(
     """
     mask = valid & (rendered > 0)
     point_labels = rendered[mask].astype(np.int64)
-    labels, compact = np.unique(point_labels, return_inverse=True)
+    # np.unique(point_labels, return_inverse=True) without its sort: labels are small ints
+    present = np.bincount(point_labels) > 0 if point_labels.size else np.zeros(0, bool)
+    labels = np.flatnonzero(present)
+    compact = (np.cumsum(present) - 1)[point_labels]
     batch = good_descriptors(
         vertex[mask],
         compact,
