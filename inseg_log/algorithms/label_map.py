@@ -195,6 +195,42 @@ def _to_world(vertex, normal, pix, rot, trans):
     return points, normals, rays
 
 
+@numba.njit(cache=True, nogil=True)
+def _frame_points(vertex, normal, valid, rot, trans, voxel_size):
+    """The frame's valid pixels with finite vertices in raster order, their world points,
+    normals and rays (``_to_world``) and voxel keys (as ``voxel_keys``) in one pass.
+
+    Returns pix (P,) int64 flat pixel indices, points, normals, rays (P, 3) float64, keys (P,)
+    int64 and whether every point lies inside the representable map.
+    """
+    pix = np.empty(valid.shape[0], np.int64)
+    n = 0
+    for p in range(valid.shape[0]):
+        if (
+            valid[p]
+            and np.isfinite(vertex[p, 0])
+            and np.isfinite(vertex[p, 1])
+            and np.isfinite(vertex[p, 2])
+        ):
+            pix[n] = p
+            n += 1
+    pix = pix[:n]
+    points, normals, rays = _to_world(vertex, normal, pix, rot, trans)
+    keys = np.empty(n, np.int64)
+    inside = True
+    lo, hi = -float(_OFFSET), float(_MASK - _OFFSET)
+    for i in range(n):
+        key = np.int64(0)
+        for c in range(3):
+            f = np.floor(points[i, c] / voxel_size)
+            if not (lo <= f <= hi):
+                inside = False
+                f = 0.0
+            key = (key << np.int64(21)) | (np.int64(f) + np.int64(_OFFSET))
+        keys[i] = key
+    return pix, points, normals, rays, keys, inside
+
+
 def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """(P, 3) world points (m) -> (P,) int64 packed voxel coordinates (non-negative)."""
     ijk = np.floor(points.astype(np.float64) / voxel_size).astype(np.int64) + _OFFSET
@@ -380,16 +416,16 @@ class SegmentMap:
                 np.ascontiguousarray(vertex, dtype=np.float32),
                 cfg.normal_window,
             )
-        flat_valid = valid.reshape(-1) & np.isfinite(vertex.reshape(-1, 3)).all(axis=1)
-        pix = np.flatnonzero(flat_valid)
-        points, normals, ray_dirs = _to_world(
+        pix, points, normals, ray_dirs, keys, inside = _frame_points(
             vertex.reshape(-1, 3),
             normal.reshape(-1, 3),
-            pix,
+            valid.reshape(-1),
             np.ascontiguousarray(rot),
             trans.copy(),
+            float(cfg.voxel_size),
         )
-        keys = voxel_keys(points, cfg.voxel_size)
+        if not inside:
+            raise ValueError("points lie outside the representable map (+-20000 voxels)")
         seg = segments.reshape(-1)[pix].astype(np.int64)
         n_segments = int(segments.max(initial=-1)) + 1
 
@@ -411,7 +447,10 @@ class SegmentMap:
         assert n >= 0, "element arrays were grown for every pixel"
         self.n_elements = int(n)
 
-        rows_after = _find(self.table_keys, self.table_rows, keys)
+        # an element keeps its row (growing rehashes keys, not rows): look up only new voxels
+        rows_after = rows.copy()
+        new_voxels = np.flatnonzero(rows < 0)
+        rows_after[new_voxels] = _find(self.table_keys, self.table_rows, keys[new_voxels])
         seen = self._visible(rows_after, points, normals, ray_dirs)
         is_root = self.label_root == np.arange(self.label_root.shape[0])
         published = is_root & (self.label_count >= cfg.min_label_elements)
