@@ -333,29 +333,39 @@ def _components(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     comp = np.full((h, w), -1, dtype=np.int32)
     size = np.zeros(h * w, dtype=np.int64)
     owner = np.zeros(h * w, dtype=np.int64)
-    queue = np.empty(h * w, dtype=np.int64)
+    qy = np.empty(h * w, dtype=np.int32)  # queue as coordinates: no division per pixel
+    qx = np.empty(h * w, dtype=np.int32)
     n_comp = 0
-    for start in range(h * w):
-        sy, sx = start // w, start % w
-        if comp[sy, sx] >= 0:
-            continue
-        original = labels[sy, sx]
-        comp[sy, sx] = n_comp
-        queue[0] = start
-        head, tail = 0, 1
-        while head < tail:
-            cy, cx = queue[head] // w, queue[head] % w
-            head += 1
-            for j in range(4):
-                ny = cy + (-1 if j == 0 else 1 if j == 1 else 0)
-                nx = cx + (-1 if j == 2 else 1 if j == 3 else 0)
-                if 0 <= ny < h and 0 <= nx < w and comp[ny, nx] < 0 and labels[ny, nx] == original:
-                    comp[ny, nx] = n_comp
-                    queue[tail] = ny * w + nx
+    for sy in range(h):
+        for sx in range(w):
+            if comp[sy, sx] >= 0:
+                continue
+            original = labels[sy, sx]
+            comp[sy, sx] = n_comp
+            qy[0], qx[0] = sy, sx
+            head, tail = 0, 1
+            while head < tail:
+                cy, cx = qy[head], qx[head]
+                head += 1
+                if cy > 0 and comp[cy - 1, cx] < 0 and labels[cy - 1, cx] == original:
+                    comp[cy - 1, cx] = n_comp
+                    qy[tail], qx[tail] = cy - 1, cx
                     tail += 1
-        size[n_comp] = tail
-        owner[n_comp] = original
-        n_comp += 1
+                if cy + 1 < h and comp[cy + 1, cx] < 0 and labels[cy + 1, cx] == original:
+                    comp[cy + 1, cx] = n_comp
+                    qy[tail], qx[tail] = cy + 1, cx
+                    tail += 1
+                if cx > 0 and comp[cy, cx - 1] < 0 and labels[cy, cx - 1] == original:
+                    comp[cy, cx - 1] = n_comp
+                    qy[tail], qx[tail] = cy, cx - 1
+                    tail += 1
+                if cx + 1 < w and comp[cy, cx + 1] < 0 and labels[cy, cx + 1] == original:
+                    comp[cy, cx + 1] = n_comp
+                    qy[tail], qx[tail] = cy, cx + 1
+                    tail += 1
+            size[n_comp] = tail
+            owner[n_comp] = original
+            n_comp += 1
     return comp, size[:n_comp], owner[:n_comp]
 
 
@@ -367,8 +377,9 @@ def enforce_connectivity(labels: np.ndarray, min_size: int) -> tuple[np.ndarray,
     any other fragment of at least ``min_size`` pixels becomes a superpixel of its own; these
     "anchors" are numbered in raster order of their first pixel. The remaining small fragments
     are absorbed by breadth-first growth from all anchors at once (FIFO in raster order, so a
-    pixel joins the anchor that reaches it first). Unlike Achanta's single raster pass, orphans
-    cannot chain into one huge region when the input labels are noisy.
+    pixel joins the anchor that reaches it first; neighbours in the order up, down, left,
+    right). Unlike Achanta's single raster pass, orphans cannot chain into one huge region when
+    the input labels are noisy.
 
     Args:
         labels: (H, W) int32 input labels (non-negative ids).
@@ -395,26 +406,37 @@ def enforce_connectivity(labels: np.ndarray, min_size: int) -> tuple[np.ndarray,
             new_id[c] = k
             k += 1
     out = np.full((h, w), -1, dtype=np.int32)
-    queue = np.empty(h * w, dtype=np.int64)
+    qy = np.empty(h * w, dtype=np.int32)
+    qx = np.empty(h * w, dtype=np.int32)
     tail = 0
-    for p in range(h * w):
-        y, x = p // w, p % w
-        lab = new_id[comp[y, x]]
-        if lab >= 0:
-            out[y, x] = lab
-            queue[tail] = p
-            tail += 1
+    for y in range(h):
+        for x in range(w):
+            lab = new_id[comp[y, x]]
+            if lab >= 0:
+                out[y, x] = lab
+                qy[tail], qx[tail] = y, x
+                tail += 1
     head = 0
     while head < tail:
-        cy, cx = queue[head] // w, queue[head] % w
+        cy, cx = qy[head], qx[head]
         head += 1
-        for j in range(4):
-            ny = cy + (-1 if j == 0 else 1 if j == 1 else 0)
-            nx = cx + (-1 if j == 2 else 1 if j == 3 else 0)
-            if 0 <= ny < h and 0 <= nx < w and out[ny, nx] < 0:
-                out[ny, nx] = out[cy, cx]
-                queue[tail] = ny * w + nx
-                tail += 1
+        lab = out[cy, cx]
+        if cy > 0 and out[cy - 1, cx] < 0:
+            out[cy - 1, cx] = lab
+            qy[tail], qx[tail] = cy - 1, cx
+            tail += 1
+        if cy + 1 < h and out[cy + 1, cx] < 0:
+            out[cy + 1, cx] = lab
+            qy[tail], qx[tail] = cy + 1, cx
+            tail += 1
+        if cx > 0 and out[cy, cx - 1] < 0:
+            out[cy, cx - 1] = lab
+            qy[tail], qx[tail] = cy, cx - 1
+            tail += 1
+        if cx + 1 < w and out[cy, cx + 1] < 0:
+            out[cy, cx + 1] = lab
+            qy[tail], qx[tail] = cy, cx + 1
+            tail += 1
     return out, k
 
 
