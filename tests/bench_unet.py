@@ -28,10 +28,17 @@ def _network() -> SegmentationNetwork:
 def test_bench_forward_320x240(benchmark, threads: int) -> None:  # type: ignore[no-untyped-def]
     net = _network()
     color = np.random.default_rng(0).integers(0, 256, size=(240, 320, 3), dtype=np.uint8)
+    geometry = None
+    if net.config.geometry != "none":
+        from inseg_log.training.geometry import frame_geometry
+
+        depth = np.random.default_rng(1).uniform(1.0, 3.0, (240, 320)).astype(np.float32)
+        k = np.array([[285.0, 0, 160], [0, 285.0, 120], [0, 0, 1]])
+        geometry = frame_geometry(depth, k)
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        net.predict(color)
-        benchmark.pedantic(net.predict, args=(color,), rounds=20, warmup_rounds=3)
+        net.predict(color, True, geometry)
+        benchmark.pedantic(net.predict, args=(color, True, geometry), rounds=20, warmup_rounds=3)
     finally:
         torch.set_num_threads(before)

@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-from inseg_log.algorithms.unet import SegmentationNetwork, UNet, UNetConfig, load_checkpoint
+from inseg_log.algorithms.unet import (
+    DEPTH_SCALE_M,
+    SegmentationNetwork,
+    UNet,
+    UNetConfig,
+    load_checkpoint,
+)
 from inseg_log.classes import TRAINED_CLASSES
 
 SHIPPED = Path(__file__).resolve().parents[1] / "inseg_log/assets/unet_synthetic.pt"
@@ -90,7 +96,12 @@ def test_shipped_checkpoint() -> None:
     assert net.device.type in ("cpu", "cuda")
     assert len(net.checkpoint_sha256) == 64
     net = SegmentationNetwork.from_checkpoint(SHIPPED, device="cpu")
-    probs, feats = net.predict(np.full((240, 320, 3), 128, np.uint8))
+    geometry = None
+    if net.config.geometry != "none":  # a wall 2 m ahead
+        geometry = np.zeros((240, 320, 4), np.float32)
+        geometry[..., 2] = -1.0
+        geometry[..., 3] = 2.0 / DEPTH_SCALE_M
+    probs, feats = net.predict(np.full((240, 320, 3), 128, np.uint8), True, geometry)
     assert probs.shape == (9, 240, 320) and feats.shape == (64, 240, 320)
     np.testing.assert_allclose(probs.sum(0), 1.0, atol=1e-5)
     _, ckpt = load_checkpoint(SHIPPED)

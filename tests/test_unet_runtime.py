@@ -34,6 +34,17 @@ def _frame(height: int = 120, width: int = 160, seed: int = 0) -> np.ndarray:
     return np.clip(big, 0, 255).astype(np.uint8)
 
 
+def _geo(runtime, color: np.ndarray) -> np.ndarray | None:
+    """Geometry inputs for ``color`` if the runtime's network has them: a tilted plane."""
+    if runtime.geometry == "none":
+        return None
+    from inseg_log.training.geometry import frame_geometry
+
+    h, w = color.shape[:2]
+    depth = (1.5 + 0.8 * np.arange(h, dtype=np.float32) / h)[:, None].repeat(w, 1)
+    return frame_geometry(depth, np.array([[w, 0, w / 2], [0, w, h / 2], [0, 0, 1.0]]))
+
+
 def _random_checkpoint(path: Path) -> Path:
     from inseg_log.training.train import TrainConfig, save_checkpoint
 
@@ -45,8 +56,8 @@ def _random_checkpoint(path: Path) -> Path:
 
 
 def _compare(onnx, ref, color: np.ndarray, full: bool) -> None:
-    p1, f1 = onnx.predict(color, full)
-    p0, f0 = ref.predict(color, full)
+    p1, f1 = onnx.predict(color, full, _geo(onnx, color))
+    p0, f0 = ref.predict(color, full, _geo(ref, color))
     assert p1.shape == p0.shape and f1.shape == f0.shape
     assert p1.dtype == np.float32 and f1.dtype == np.float32
     assert np.abs(p1 - p0).max() <= TOLERANCE["probs_abs"]
@@ -77,18 +88,18 @@ def test_onnxruntime_matches_torch_on_another_checkpoint(tmp_path: Path) -> None
 def test_onnxruntime_is_deterministic_and_caches_by_checkpoint(tmp_path: Path) -> None:
     color = _frame(seed=4)
     first = load_runtime(BUILTIN_CHECKPOINT, "onnxruntime", "cpu", cache=tmp_path)
-    a = first.predict(color, False)
-    assert a[0].tobytes() == first.predict(color, False)[0].tobytes()
+    a = first.predict(color, False, _geo(first, color))
+    assert a[0].tobytes() == first.predict(color, False, _geo(first, color))[0].tobytes()
     (exported,) = first.exported
     assert exported is not None and exported.parent == tmp_path
     assert first.checkpoint_sha256[:12] in exported.name and "120x160" in exported.name
     mtime = exported.stat().st_mtime_ns
     second = load_runtime(BUILTIN_CHECKPOINT, "onnxruntime", "cpu", cache=tmp_path)
-    b = second.predict(color, False)
+    b = second.predict(color, False, _geo(second, color))
     assert exported.stat().st_mtime_ns == mtime  # loaded from the cache, not exported again
     assert a[0].tobytes() == b[0].tobytes() and a[1].tobytes() == b[1].tobytes()
     other = load_runtime(_random_checkpoint(tmp_path / "r.pt"), "onnxruntime", cache=tmp_path)
-    other.predict(color, False)
+    other.predict(color, False, _geo(other, color))
     assert other.exported[0] != exported  # another checkpoint, another export
 
 
@@ -96,7 +107,8 @@ def test_read_only_cache_exports_into_memory(tmp_path: Path) -> None:
     blocked = tmp_path / "file"
     blocked.write_text("not a folder")
     onnx = load_runtime(BUILTIN_CHECKPOINT, "onnxruntime", "cpu", cache=blocked / "onnx")
-    probs, _ = onnx.predict(_frame(48, 64), False)
+    small = _frame(48, 64)
+    probs, _ = onnx.predict(small, False, _geo(onnx, small))
     assert probs.shape[1:] == (48, 64) and onnx.exported == [None]
 
 
