@@ -46,6 +46,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.sparse import coo_matrix
@@ -102,6 +103,25 @@ class PairMeasures:
     accepted: np.ndarray
 
 
+@numba.njit(cache=True, nogil=True)
+def _neighbour_flags(lab: np.ndarray, k: int) -> np.ndarray:
+    """(K*K,) bool, True at a*K + b (a < b) for every 4-neighbouring pixel pair of labels a, b."""
+    h, w = lab.shape
+    seen = np.zeros(k * k, dtype=np.bool_)
+    for y in range(h):
+        for x in range(w):
+            a = lab[y, x]
+            if x + 1 < w:
+                b = lab[y, x + 1]
+                if a != b:
+                    seen[min(a, b) * k + max(a, b)] = True
+            if y + 1 < h:
+                b = lab[y + 1, x]
+                if a != b:
+                    seen[min(a, b) * k + max(a, b)] = True
+    return seen
+
+
 def superpixel_adjacency(labels: np.ndarray) -> np.ndarray:
     """Pairs of 4-neighbouring superpixels (horizontal and vertical pixel pairs).
 
@@ -115,16 +135,12 @@ def superpixel_adjacency(labels: np.ndarray) -> np.ndarray:
         raise ValueError(f"labels must be (H, W), got {getattr(labels, 'shape', None)}")
     if not np.issubdtype(labels.dtype, np.integer):
         raise ValueError(f"labels must be integers, got {labels.dtype}")
-    lab = labels.astype(np.int64)
+    lab = np.ascontiguousarray(labels, dtype=np.int64)
     k = int(lab.max()) + 1 if lab.size else 0
-    a = np.concatenate([lab[:, :-1].ravel(), lab[:-1, :].ravel()])
-    b = np.concatenate([lab[:, 1:].ravel(), lab[1:, :].ravel()])
-    differ = a != b
-    lo = np.minimum(a[differ], b[differ])
-    hi = np.maximum(a[differ], b[differ])
-    seen = np.zeros(k * k, dtype=bool)  # K^2 ~ 6e4 flags: cheaper than sorting ~1.5e5 codes
-    seen[lo * k + hi] = True
-    codes = np.flatnonzero(seen)
+    if lab.size and lab.min() < 0:
+        raise ValueError("labels must be non-negative")
+    # K^2 ~ 6e4 flags: cheaper than sorting ~1.5e5 codes
+    codes = np.flatnonzero(_neighbour_flags(lab, k))
     return np.stack([codes // max(k, 1), codes % max(k, 1)], axis=1).astype(np.int32)
 
 
