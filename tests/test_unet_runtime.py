@@ -168,3 +168,31 @@ def test_recording_manifest_names_the_runtime(tmp_path: Path) -> None:
         with Recording.open(out) as rec:
             assert rec.manifest.unet_runtime.startswith(prefix)
             assert rec.manifest.config["unet"]["runtime"] == runtime
+
+
+def test_int8_graph_agrees_with_fp32_and_is_cached_apart(tmp_path: Path) -> None:
+    """The statically quantized graph: same classes on >= 95 % of the pixels of a synthetic
+    frame (an evaluation room, not one of the calibration rooms), deterministic, its own cache
+    entry, named in the runtime's name; int8 on torch is refused."""
+    from inseg_log.sources.synthetic import SyntheticConfig, SyntheticSource
+
+    frame = SyntheticSource(SyntheticConfig(seed=3, frames=4, width=160, height=120)).frame(2)
+    fp32 = load_runtime(BUILTIN_CHECKPOINT, "onnxruntime", "cpu", cache=tmp_path)
+    int8 = load_runtime(BUILTIN_CHECKPOINT, "onnxruntime", "cpu", cache=tmp_path, precision="int8")
+    assert "int8" in int8.name and "int8" not in fp32.name
+    geo = None
+    if fp32.geometry != "none":
+        from inseg_log.training.geometry import frame_geometry
+
+        geo = frame_geometry(frame.depth, frame.intrinsics.matrix())
+    p0, f0 = fp32.predict(frame.color, False, geo)
+    p1, f1 = int8.predict(frame.color, False, geo)
+    assert p1.shape == p0.shape and f1.shape == f0.shape
+    assert (p1.argmax(0) == p0.argmax(0)).mean() >= 0.95
+    np.testing.assert_allclose(p1.sum(0), 1.0, atol=1e-5)
+    assert np.abs(p1 - p0).max() > TOLERANCE["probs_abs"]  # it is a different graph
+    again = load_runtime(BUILTIN_CHECKPOINT, "onnxruntime", "cpu", cache=tmp_path, precision="int8")
+    assert again.predict(frame.color, False, geo)[0].tobytes() == p1.tobytes()
+    assert fp32.exported[0] != int8.exported[0] and again.exported == int8.exported
+    with pytest.raises(RuntimeError, match="int8"):
+        load_runtime(BUILTIN_CHECKPOINT, "torch", "cpu", precision="int8")

@@ -15,6 +15,13 @@ and ``device`` allows it, else ONNX Runtime on the CPU, else torch on the CPU (w
 or the exporter is missing; the reason is kept in ``UNetRuntime.note``). The runtime's ``name``
 goes into the recording's manifest (``RunManifest.unet_runtime``).
 
+``precision="int8"`` (ONNX Runtime on the CPU only) quantizes the exported graph statically
+(``quantize_int8``: QDQ, per-channel int8 weights, uint8 activations whose ranges come from
+``CALIBRATION_FRAMES`` frames of synthetic training rooms, never evaluation rooms or real
+frames); the quantized graph is cached like the float one. On CPUs with VNNI/AMX it halves
+the U-Net's CPU time; it changes the outputs by more than ``TOLERANCE`` (measured accuracy in
+``docs/results.md``), so the manifest's ``unet_runtime`` says ``int8``.
+
 Determinism: both runtimes run on the calling thread with a fixed thread count; ONNX Runtime
 runs its graph sequentially without spinning threads, so a frame gives the same bits every run
 on the same machine.
@@ -45,6 +52,12 @@ RuntimeName = Literal["auto", "onnxruntime", "torch"]
 DeviceName = Literal["auto", "cpu", "cuda"]
 #: Bump when the exported graph changes (invalidates cached exports).
 EXPORT_VERSION = 1
+#: Bump when the int8 quantization changes (its recipe or calibration frames).
+QUANT_VERSION = 1
+#: Synthetic training rooms and frames whose activations set the int8 ranges.
+CALIBRATION_SEEDS = (1000, 1001, 1002, 1003)
+CALIBRATION_FRAMES = 16
+Precision = Literal["fp32", "int8"]
 OPSET = 17
 #: Largest differences between the ONNX Runtime and torch outputs on the shipped checkpoint
 #: (absolute on the probabilities; on the features relative to their largest magnitude).
@@ -161,6 +174,62 @@ def export_onnx(model: UNet, height: int, width: int, full_resolution_features: 
     raise RuntimeError("; ".join(errors))
 
 
+def calibration_inputs(model: UNet, height: int, width: int) -> list[np.ndarray]:
+    """``CALIBRATION_FRAMES`` (1, C, H, W) float32 network inputs rendered from the synthetic
+    training rooms ``CALIBRATION_SEEDS`` (colour, and geometry when the network has it)."""
+    from inseg_log.sources.synthetic import SyntheticConfig, SyntheticSource
+    from inseg_log.training.geometry import frame_geometry
+
+    per_room = -(-CALIBRATION_FRAMES // len(CALIBRATION_SEEDS))
+    out: list[np.ndarray] = []
+    for seed in CALIBRATION_SEEDS:
+        source = SyntheticSource(
+            SyntheticConfig(seed=seed, frames=150, loop_frames=150, width=width, height=height)
+        )
+        for k in range(per_room):
+            frame = source.frame(k * 150 // per_room)
+            geometry = None
+            if model.config.geometry != "none":
+                geometry = frame_geometry(frame.depth, frame.intrinsics.matrix())
+            out.append(network_input(frame.color, geometry, model.config)[None])
+    return out[:CALIBRATION_FRAMES]
+
+
+def quantize_int8(model: UNet, graph: bytes, height: int, width: int) -> bytes:
+    """The int8 (QDQ) graph of an exported float ``graph`` (see the module docstring)."""
+    import tempfile
+
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    name = _input_name(model)
+    inputs = calibration_inputs(model, height, width)
+
+    class _Reader(CalibrationDataReader):
+        def __init__(self) -> None:
+            self._items = iter(inputs)
+
+        def get_next(self) -> dict[str, np.ndarray] | None:
+            x = next(self._items, None)
+            return None if x is None else {name: x}
+
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fp32, pre, int8 = (Path(tmp) / f"{n}.onnx" for n in ("fp32", "pre", "int8"))
+        fp32.write_bytes(graph)
+        quant_pre_process(str(fp32), str(pre))
+        quantize_static(
+            str(pre), str(int8), _Reader(), quant_format=QuantFormat.QDQ,
+            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
+        )  # fmt: skip
+        return int8.read_bytes()
+
+
 class OnnxUNetRuntime:
     """The network on ONNX Runtime, exported from the torch checkpoint per frame size.
 
@@ -179,6 +248,7 @@ class OnnxUNetRuntime:
         threads: int = 1,
         providers: tuple[str, ...] = ("CPUExecutionProvider",),
         cache: Path | None = None,
+        precision: Precision = "fp32",
     ) -> None:
         import onnxruntime as ort
 
@@ -189,18 +259,21 @@ class OnnxUNetRuntime:
         self.providers = providers
         self.cache = cache if cache is not None else cache_dir()
         self.device = "cuda" if providers[0] == "CUDAExecutionProvider" else "cpu"
-        self.name = f"onnxruntime {ort.__version__} {providers[0]}"
+        self.precision = precision
+        suffix = " int8" if precision == "int8" else ""
+        self.name = f"onnxruntime {ort.__version__} {providers[0]}{suffix}"
         self.note = ""
         self._sessions: dict[tuple[int, int, bool], Any] = {}
         self.exported: list[Path | None] = []  # what each new session was built from
 
     def cache_path(self, height: int, width: int, full: bool) -> Path:
         """The cached export of one frame size."""
+        quant = f"|int8-{QUANT_VERSION}" if self.precision == "int8" else ""
         key = hashlib.sha256(
             f"{self.checkpoint_sha256}|{height}x{width}|{full}|{EXPORT_VERSION}|"
-            f"{OPSET}|{torch.__version__}".encode()
+            f"{OPSET}|{torch.__version__}{quant}".encode()
         ).hexdigest()[:16]
-        res = "full" if full else "half"
+        res = ("full" if full else "half") + ("-int8" if self.precision == "int8" else "")
         return self.cache / f"unet-{self.checkpoint_sha256[:12]}-{height}x{width}-{res}-{key}.onnx"
 
     def _graph(self, height: int, width: int, full: bool) -> tuple[bytes, Path | None]:
@@ -210,6 +283,8 @@ class OnnxUNetRuntime:
         except OSError:
             pass
         data = export_onnx(self.model, height, width, full)
+        if self.precision == "int8":
+            data = quantize_int8(self.model, data, height, width)
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
@@ -275,8 +350,11 @@ def load_runtime(
     device: DeviceName | None = "auto",
     threads: int = 1,
     cache: Path | None = None,
+    precision: Precision = "fp32",
 ) -> UNetRuntime:
     """The U-Net of checkpoint ``path`` on the chosen runtime (see the module docstring).
+
+    ``precision="int8"`` needs ONNX Runtime on the CPU (RuntimeError otherwise, naming why).
 
     ``runtime="onnxruntime"`` uses the CUDA execution provider when onnxruntime-gpu offers it
     and ``device`` allows CUDA, the CPU otherwise; it raises RuntimeError when ONNX Runtime or
@@ -286,19 +364,25 @@ def load_runtime(
     path = Path(path)
     if runtime not in ("auto", "onnxruntime", "torch"):
         raise ValueError(f"runtime must be 'auto', 'onnxruntime' or 'torch', got {runtime!r}")
+    if precision not in ("fp32", "int8"):
+        raise ValueError(f"precision must be 'fp32' or 'int8', got {precision!r}")
     use_cuda = _cuda_wanted(device)
+    if precision == "int8":
+        if runtime == "torch":
+            raise RuntimeError("unet.precision=int8 needs unet.runtime onnxruntime or auto")
+        use_cuda = False  # the quantized graph is for the CPU
     if runtime == "torch" or (runtime == "auto" and use_cuda):
         return TorchUNetRuntime(SegmentationNetwork.from_checkpoint(path, device=device))
     try:
         import onnxruntime as ort
     except ImportError as exc:
-        if runtime == "onnxruntime":
+        if runtime == "onnxruntime" or precision == "int8":
             raise RuntimeError(f"unet.runtime=onnxruntime: {exc}") from None
         network = SegmentationNetwork.from_checkpoint(path, device="cpu")
         return TorchUNetRuntime(network, note=f"onnxruntime not importable ({exc})")
     if importlib.util.find_spec("onnx") is None:  # the exporter needs it (imported on export:
         # importing it costs ~0.6 s at start even when the export is cached)
-        if runtime == "onnxruntime":
+        if runtime == "onnxruntime" or precision == "int8":
             raise RuntimeError(
                 "unet.runtime=onnxruntime: cannot export the network: No module named 'onnx'"
             ) from None
@@ -308,7 +392,7 @@ def load_runtime(
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
     if use_cuda and "CUDAExecutionProvider" in ort.get_available_providers():
         providers = ("CUDAExecutionProvider", "CPUExecutionProvider")
-    return OnnxUNetRuntime(model, file_sha256(path), threads, providers, cache)
+    return OnnxUNetRuntime(model, file_sha256(path), threads, providers, cache, precision)
 
 
 def runtime_description(runtime: UNetRuntime) -> str:

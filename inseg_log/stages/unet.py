@@ -49,6 +49,12 @@ class UNetStageConfig(StrictModel):
         "on the CPU (exported from the checkpoint, cached), else torch; the recording's manifest "
         "names the one used (unet_runtime)",
     )
+    precision: Literal["fp32", "int8"] = Field(
+        "fp32",
+        description="'int8': ONNX Runtime on the CPU with a statically quantized graph "
+        "(ranges from synthetic training rooms; about half the CPU time on VNNI/AMX CPUs; "
+        "outputs differ from fp32, see docs/results.md)",
+    )
     full_resolution_features: bool = Field(
         False,
         description="upsample the 64-d map to the frame size (default: keep it at the "
@@ -107,7 +113,9 @@ class UNetStage(Stage):
         torch.set_num_threads(config.threads)
         path = checkpoint_path(config)
         try:
-            self.network = load_runtime(path, config.runtime, config.device, config.threads)
+            self.network = load_runtime(
+                path, config.runtime, config.device, config.threads, precision=config.precision
+            )
         except RuntimeError as exc:
             raise ConfigError(str(exc).splitlines()[0]) from None
         camera = getattr(getattr(run, "config", None), "camera", None)
