@@ -179,11 +179,26 @@ def feature_planes(lab: np.ndarray, normals: np.ndarray, normal_valid: np.ndarra
         (7, H, W) float32: L, a, b, nx, ny, nz, normal_valid (1.0/0.0); normals 0 where invalid.
     """
     _check_inputs(lab, normals, normal_valid)
-    h, w = normal_valid.shape
+    return _stack_planes(
+        np.ascontiguousarray(lab, dtype=np.float32),
+        np.ascontiguousarray(normals, dtype=np.float32),
+        np.ascontiguousarray(normal_valid),
+    )
+
+
+@njit(cache=True, nogil=True)
+def _stack_planes(lab: np.ndarray, normals: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``feature_planes`` in one pass (float32 copies; normals 0 where invalid)."""
+    h, w = valid.shape
     planes = np.empty((_PLANES, h, w), dtype=np.float32)
-    planes[0:3] = np.moveaxis(lab, 2, 0)
-    planes[3:6] = np.moveaxis(np.where(normal_valid[..., None], normals, 0.0), 2, 0)
-    planes[6] = normal_valid
+    for y in range(h):
+        for x in range(w):
+            for c in range(3):
+                planes[c, y, x] = lab[y, x, c]
+            ok = valid[y, x]
+            for c in range(3):
+                planes[3 + c, y, x] = normals[y, x, c] if ok else np.float32(0.0)
+            planes[6, y, x] = np.float32(1.0) if ok else np.float32(0.0)
     return planes
 
 
@@ -441,32 +456,37 @@ def enforce_connectivity(labels: np.ndarray, min_size: int) -> tuple[np.ndarray,
 
 
 @njit(cache=True, nogil=True)
-def _gradient(planes: np.ndarray, color_weight: float, alpha: float) -> np.ndarray:
-    """Seed gradient in eq. 1 units: ||dLab_x|| + ||dLab_y|| + alpha (||dN_x|| + ||dN_y||).
+def _gradient_at(
+    planes: np.ndarray, ys: np.ndarray, xs: np.ndarray, color_weight: float, alpha: float
+) -> np.ndarray:
+    """Seed gradient in eq. 1 units at the pixels (ys[i], xs[i]) -> (N,) float64:
+    ||dLab_x|| + ||dLab_y|| + alpha (||dN_x|| + ||dN_y||).
 
     Central differences; a normal difference counts only where both neighbours have a normal.
     Border pixels get +inf so they are never chosen as seeds.
     """
     _, h, w = planes.shape
-    g = np.full((h, w), np.inf)
-    for y in range(1, h - 1):
-        for x in range(1, w - 1):
-            gl = 0.0
-            gn = 0.0
-            for axis in range(2):
-                ya, xa, yb, xb = (y, x + 1, y, x - 1) if axis == 0 else (y + 1, x, y - 1, x)
+    g = np.full(ys.shape[0], np.inf)
+    for i in range(ys.shape[0]):
+        y, x = ys[i], xs[i]
+        if not (1 <= y < h - 1 and 1 <= x < w - 1):
+            continue
+        gl = 0.0
+        gn = 0.0
+        for axis in range(2):
+            ya, xa, yb, xb = (y, x + 1, y, x - 1) if axis == 0 else (y + 1, x, y - 1, x)
+            s = 0.0
+            for c in range(3):
+                diff = planes[c, ya, xa] - planes[c, yb, xb]
+                s += diff * diff
+            gl += np.sqrt(s)
+            if planes[6, ya, xa] > 0.5 and planes[6, yb, xb] > 0.5:
                 s = 0.0
-                for c in range(3):
+                for c in range(3, 6):
                     diff = planes[c, ya, xa] - planes[c, yb, xb]
                     s += diff * diff
-                gl += np.sqrt(s)
-                if planes[6, ya, xa] > 0.5 and planes[6, yb, xb] > 0.5:
-                    s = 0.0
-                    for c in range(3, 6):
-                        diff = planes[c, ya, xa] - planes[c, yb, xb]
-                        s += diff * diff
-                    gn += np.sqrt(s)
-            g[y, x] = color_weight * gl + alpha * gn
+                gn += np.sqrt(s)
+        g[i] = color_weight * gl + alpha * gn
     return g
 
 
@@ -495,11 +515,14 @@ def grid_seeds(planes: np.ndarray, config: SlicConfig) -> tuple[np.ndarray, floa
         indexing="ij",
     )
     gy, gx = gy.ravel(), gx.ravel()
-    grad = _gradient(planes, 1.0 if config.use_color else 0.0, float(config.alpha))
     offsets = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
     py = np.clip(gy[:, None] + offsets[None, :, 0], 0, h - 1)
     px = np.clip(gx[:, None] + offsets[None, :, 1], 0, w - 1)
-    best = np.argmin(grad[py, px], axis=1)
+    # the gradient only at the 3x3 patches (~9K pixels, not the whole image)
+    grad = _gradient_at(
+        planes, py.ravel(), px.ravel(), 1.0 if config.use_color else 0.0, float(config.alpha)
+    )
+    best = np.argmin(grad.reshape(py.shape), axis=1)
     rows = np.arange(gy.size)
     sy_best, sx_best = py[rows, best], px[rows, best]
     centres = np.zeros((gy.size, _CENTRE_WIDTH), dtype=np.float64)
