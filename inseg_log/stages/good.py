@@ -6,6 +6,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+import numba
 import numpy as np
 
 from inseg_log.algorithms.good import GoodBatch, GoodConfig, good_descriptors
@@ -33,14 +34,19 @@ def frame_descriptors(
         labels (L,) uint32 ascending, their :class:`GoodBatch` (descriptors (L, 3 bins^2),
         valid, extents, normals, centroids), point counts (L,) int32. L may be 0.
     """
-    mask = valid & (rendered > 0)
-    point_labels = rendered[mask].astype(np.int64)
-    # np.unique(point_labels, return_inverse=True) without its sort: labels are small ints
-    present = np.bincount(point_labels) > 0 if point_labels.size else np.zeros(0, bool)
-    labels = np.flatnonzero(present)
-    compact = (np.cumsum(present) - 1)[point_labels]
+    if rendered.shape != valid.shape or vertex.shape != (*valid.shape, 3):
+        raise ValueError(f"R {rendered.shape}, vertex {vertex.shape}, valid {valid.shape} differ")
+    top = int(rendered.max(initial=0))
+    # vertex[mask] and np.unique(rendered[mask], return_inverse=True), mask = valid & (R > 0),
+    # in one pass without a sort (labels are small ints)
+    points, labels, compact = _gather(
+        np.ascontiguousarray(rendered, dtype=np.int64),
+        np.ascontiguousarray(vertex, dtype=np.float32),
+        np.ascontiguousarray(valid, dtype=np.bool_),
+        max(top, 0) + 1,
+    )
     batch = good_descriptors(
-        vertex[mask],
+        points,
         compact,
         max(labels.size, 1),
         bins=config.bins,
@@ -51,6 +57,43 @@ def frame_descriptors(
     batch = GoodBatch(*(field[: labels.size] for field in batch))
     counts = np.bincount(compact, minlength=labels.size).astype(np.int32)
     return labels.astype(np.uint32), batch, counts
+
+
+@numba.njit(cache=True, nogil=True)
+def _gather(
+    rendered: np.ndarray, vertex: np.ndarray, valid: np.ndarray, n: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points (M, 3) float32 of the valid pixels with a label > 0 in raster order, the labels
+    present (L,) int64 ascending and each point's index into them (M,) int64."""
+    h, w = valid.shape
+    present = np.zeros(n, np.bool_)
+    m = 0
+    for y in range(h):
+        for x in range(w):
+            if valid[y, x] and rendered[y, x] > 0:
+                present[rendered[y, x]] = True
+                m += 1
+    index = np.full(n, -1, np.int64)
+    k = 0
+    for label in range(n):
+        if present[label]:
+            index[label] = k
+            k += 1
+    labels = np.empty(k, np.int64)
+    for label in range(n):
+        if present[label]:
+            labels[index[label]] = label
+    points = np.empty((m, 3), np.float32)
+    compact = np.empty(m, np.int64)
+    i = 0
+    for y in range(h):
+        for x in range(w):
+            if valid[y, x] and rendered[y, x] > 0:
+                for c in range(3):
+                    points[i, c] = vertex[y, x, c]
+                compact[i] = index[rendered[y, x]]
+                i += 1
+    return points, labels, compact
 
 
 class GoodStage(Stage):
