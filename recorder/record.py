@@ -9,6 +9,7 @@ exactly the same frames.
 
 from __future__ import annotations
 
+import gc
 import signal
 import threading
 import time
@@ -300,6 +301,11 @@ class Recorder:
         left cut after its last complete chunk for ``inseg-log recover``. Then
         ``RecordFailedError`` (one line naming the kept file) is raised.
         """
+        # The objects alive now (modules, the network, the stage tables) stay for the whole run:
+        # out of the cyclic collector's generations, a full collection no longer walks them
+        # (~100 ms per full collection mid-recording otherwise, a frame-time spike). Undone
+        # when the frames are done.
+        gc.freeze()
         previous: dict[int, Any] = {}
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -318,6 +324,7 @@ class Recorder:
         finally:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
+            gc.unfreeze()  # back to the oldest generation: collected as usual after the run
         if failure is not None:
             self._fail(failure, t0)
         self.summary.interrupted = self._stop.is_set()
