@@ -14,6 +14,7 @@ rolled forward over the processed frames in between, fed with recorded inputs. S
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import os
 import struct
@@ -518,6 +519,7 @@ class Replayer:
         summary = ReplaySummary(path=self.output, plan=self.plan)
         pipeline = Pipeline(self.table, self.config, run=self.run_context, only=self.plan.stages)
         writer: RecordingWriter | None = None
+        gc.freeze()  # as the recorder: no full collection over the long-lived heap mid-replay
         try:
             copied = set(self.plan.copied)
             produced = [c for c in pipeline_channels(pipeline) if c.topic not in copied]
@@ -553,6 +555,7 @@ class Replayer:
                 writer.abort()
             raise
         finally:
+            gc.unfreeze()
             self.rec.close()
         summary.wall_s = time.perf_counter() - t0
         summary.bytes = self.output.stat().st_size
