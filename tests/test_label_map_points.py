@@ -41,3 +41,24 @@ def test_frame_points_flag_points_outside_the_map() -> None:
         vertex, np.zeros_like(vertex), np.ones(2, bool), np.eye(3), np.zeros(3), 0.02
     )
     assert not inside
+
+
+def test_greedy_match_follows_the_overlap_order_and_thresholds() -> None:
+    from inseg_log.algorithms.label_map import _greedy_match
+
+    rng = np.random.default_rng(9)
+    seg = rng.integers(0, 6, 40)
+    lab = rng.integers(1, 9, 40)
+    count = rng.integers(1, 60, 40)
+    size = rng.integers(20, 150, 6)
+    order = np.lexsort((lab, seg, -count))
+    got = np.zeros(6, np.int64)
+    _greedy_match(seg[order], lab[order], count[order], size, 20, 0.2, got)
+    want, used = np.zeros(6, np.int64), set()
+    for s, la, c in sorted(zip(seg, lab, count, strict=True), key=lambda t: (-t[2], t[0], t[1])):
+        if want[s] or la in used or c < 20 or c < 0.2 * size[s]:
+            continue
+        want[s] = la
+        used.add(la)
+    np.testing.assert_array_equal(got, want)
+    assert got.any()

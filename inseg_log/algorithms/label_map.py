@@ -320,6 +320,23 @@ def _visible_labels(
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _greedy_match(pair_seg, pair_label, pair_count, seg_size, min_pixels, min_fraction, seg_label):
+    """Step 3 over pairs sorted by decreasing overlap: a segment takes the first label not yet
+    taken whose overlap passes both thresholds (``seg_label`` updated in place)."""
+    top = 0
+    for i in range(pair_label.shape[0]):
+        top = max(top, pair_label[i])
+    used = np.zeros(top + 1, np.bool_)
+    for i in range(pair_seg.shape[0]):
+        s, lab, c = pair_seg[i], pair_label[i], pair_count[i]
+        if seg_label[s] != 0 or used[lab]:
+            continue
+        if c >= min_pixels and c >= min_fraction * seg_size[s]:
+            seg_label[s] = lab
+            used[lab] = True
+
+
 class SegmentMap:
     """The labelled element map and its label bookkeeping (union-find, counts, merge counters).
 
@@ -493,13 +510,15 @@ class SegmentMap:
         cfg = self.config
         seg_label = np.zeros(seg_size.shape[0], np.int64)
         order = np.lexsort((pair_label, pair_seg, -pair_count))
-        used: set[int] = set()
-        for s, lab, c in zip(pair_seg[order], pair_label[order], pair_count[order], strict=True):
-            if seg_label[s] or int(lab) in used:
-                continue
-            if c >= cfg.min_overlap_pixels and c >= cfg.min_overlap_fraction * seg_size[s]:
-                seg_label[s] = lab
-                used.add(int(lab))
+        _greedy_match(
+            pair_seg[order].astype(np.int64),
+            pair_label[order].astype(np.int64),
+            pair_count[order].astype(np.int64),
+            seg_size.astype(np.int64),
+            int(cfg.min_overlap_pixels),
+            float(cfg.min_overlap_fraction),
+            seg_label,
+        )
         fresh = np.flatnonzero((seg_label == 0) & (seg_size >= cfg.min_segment_pixels))
         if fresh.size:
             seg_label[fresh] = self._new_labels(fresh.size)
