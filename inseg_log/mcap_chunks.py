@@ -26,7 +26,7 @@ from typing import IO, Any
 from mcap._chunk_builder import ChunkBuilder
 from mcap.data_stream import ReadDataStream
 from mcap.reader import SeekingReader, make_reader
-from mcap.records import Chunk, ChunkIndex, Message
+from mcap.records import Chunk, ChunkIndex, Message, MessageIndex
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import Writer as McapWriter
 
@@ -45,6 +45,7 @@ _PRIVATE = (
     "_Writer__statistics",
     "_Writer__chunk_indices",
     "_Writer__enable_data_crcs",
+    "_Writer__record_builder",
 )
 
 
@@ -74,6 +75,102 @@ def _use_levelled_zstd() -> None:
     zstd = getattr(writer_module, "zstandard", None)
     if zstd is not None and not isinstance(zstd, _LevelledZstd):
         writer_module.zstandard = _LevelledZstd(zstd)
+
+
+class _JoinedRecords:
+    """The ``mcap`` RecordBuilder interface over a list of byte strings joined once at ``end``.
+
+    The ``mcap`` builder writes every record into a BytesIO that grows (and is copied) as the
+    chunk fills; a chunk of 1-2 MB a frame cost ~1 ms of copying. Same bytes out.
+    """
+
+    def __init__(self) -> None:
+        self._parts: list[bytes] = []
+        self._count = 0
+        self._start = 0
+        self._start_count = 0
+        self._opcode = 0
+
+    @property
+    def count(self) -> int:
+        return self._count
+
+    def start_record(self, opcode: int) -> None:
+        self._start, self._start_count, self._opcode = len(self._parts), self._count, opcode
+        self._parts.append(b"")  # the opcode and length, set by finish_record
+        self._count += 9
+
+    def finish_record(self) -> None:
+        length = self._count - self._start_count - 9
+        self._parts[self._start] = struct.pack("<BQ", self._opcode, length)
+
+    def write(self, data: bytes | bytearray | memoryview) -> None:
+        if not isinstance(data, bytes):
+            data = bytes(data)  # keep no view of a buffer the caller may change
+        self._parts.append(data)
+        self._count += len(data)
+
+    def write_prefixed_string(self, value: str) -> None:
+        data = value.encode()
+        self.write4(len(data))
+        self.write(data)
+
+    def write1(self, value: int) -> None:
+        self.write(struct.pack("<B", value))
+
+    def write2(self, value: int) -> None:
+        self.write(struct.pack("<H", value))
+
+    def write4(self, value: int) -> None:
+        self.write(struct.pack("<I", value))
+
+    def write8(self, value: int) -> None:
+        self.write(struct.pack("<Q", value))
+
+    def end(self) -> bytes:
+        data = b"".join(self._parts)
+        self._parts, self._count = [], 0
+        return data
+
+
+_MESSAGE_HEADER = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
+_MESSAGE_OPCODE = 0x05
+
+
+class _JoinedChunkBuilder(ChunkBuilder):
+    """An ``mcap`` ChunkBuilder whose records are joined once (``_JoinedRecords``); a message
+    record is packed in one call instead of six."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.record_writer = _JoinedRecords()  # type: ignore[assignment]
+
+    def add_message(self, message: Message) -> None:
+        if self.num_messages == 0:
+            self.message_start_time = message.log_time
+        else:
+            self.message_start_time = min(self.message_start_time, message.log_time)
+        self.message_end_time = max(self.message_end_time, message.log_time)
+        index = self.message_indices.get(message.channel_id)
+        if not index:
+            index = self.message_indices[message.channel_id] = MessageIndex(
+                channel_id=message.channel_id, records=[]
+            )
+        writer = self.record_writer
+        index.records.append((message.log_time, writer.count))
+        self.num_messages += 1
+        data = message.data
+        writer.write(
+            _MESSAGE_HEADER.pack(
+                _MESSAGE_OPCODE,
+                22 + len(data),
+                message.channel_id,
+                message.sequence,
+                message.log_time,
+                message.publish_time,
+            )
+        )
+        writer.write(data)
 
 
 def group_of_topic(topic: str) -> str:
@@ -143,6 +240,7 @@ class GroupedWriter(McapWriter):
         missing = [name for name in _PRIVATE if not hasattr(self, name)]
         if missing:  # pragma: no cover - another mcap version
             raise RuntimeError(f"mcap writer internals changed: no {', '.join(missing)}")
+        self._Writer__record_builder = _JoinedRecords()  # chunk records copied once, not grown
         self._group_of = group_of
         self._idle: ChunkBuilder = self._Writer__chunk_builder  # stays empty
         self._builders: dict[str, ChunkBuilder] = {}
@@ -183,7 +281,7 @@ class GroupedWriter(McapWriter):
         group = self._group_of_channel.get(channel_id, "")
         builder = self._builders.get(group)
         if builder is None:
-            builder = self._builders[group] = ChunkBuilder()
+            builder = self._builders[group] = _JoinedChunkBuilder()
         self._Writer__chunk_builder = builder
         try:
             super().add_message(

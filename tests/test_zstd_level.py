@@ -35,3 +35,39 @@ def test_chunks_are_zstd_at_the_chosen_level_and_decode_to_the_messages() -> Non
     raw = zstandard.decompress(body[-chunk.compressed_size :], chunk.uncompressed_size)
     assert chunk.compressed_size == len(zstandard.compress(raw, ZSTD_LEVEL))
     assert ZSTD_LEVEL == 3 or chunk.compressed_size != len(zstandard.compress(raw, 3))
+
+
+def _write(messages: list[tuple[int, bytes]]) -> bytes:
+    out = BytesIO()
+    writer = GroupedWriter(out, compression=CompressionType.ZSTD, enable_crcs=True, chunk_size=4096)
+    writer.start(profile="test")
+    schema = writer.register_schema("raw", "", b"")
+    channels = [writer.register_channel(f"/raw{i}", "raw", schema) for i in range(3)]
+    for i, (channel, data) in enumerate(messages):
+        writer.add_message(
+            channels[channel], log_time=10 * i, data=data, publish_time=i, sequence=i
+        )
+    writer.finish()
+    return out.getvalue()
+
+
+def test_joined_builders_write_the_bytes_of_mcaps_own(monkeypatch) -> None:
+    from mcap._chunk_builder import ChunkBuilder
+    from mcap.data_stream import RecordBuilder
+
+    import inseg_log.mcap_chunks as mcap_chunks
+
+    rng = np.random.default_rng(1)
+    messages = [
+        (int(c), rng.integers(0, 255, int(n), np.uint8).tobytes())
+        for c, n in zip(rng.integers(0, 3, 40), rng.integers(0, 3000, 40), strict=True)
+    ]
+    messages.append((1, bytearray(b"mutable")))
+    ours = _write(messages)
+    monkeypatch.setattr(mcap_chunks, "_JoinedChunkBuilder", ChunkBuilder)
+    monkeypatch.setattr(mcap_chunks, "_JoinedRecords", RecordBuilder)
+    theirs = _write(messages)
+    assert ours == theirs
+    reader = make_reader(BytesIO(ours))
+    got = sorted((m.sequence, bytes(m.data)) for _, _, m in reader.iter_messages())
+    assert got == [(i, bytes(d)) for i, (_, d) in enumerate(messages)]
