@@ -17,6 +17,7 @@ still without decoding).
 from __future__ import annotations
 
 import struct
+import zlib
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from io import BytesIO
@@ -423,13 +424,57 @@ class ChunkFile:
 
 def _check_chunk(path: Path, record: bytes, offset: int) -> None:
     """RecordingError (one line) when the chunk record's data fails its CRC or decompression
-    (see ``inseg_log.recorder.scan``); costs one decompression, no decoding."""
+    (see ``inseg_log.recorder.scan``); costs one decompression and one CRC, no record parsing
+    (a chunk written without a CRC is checked by decoding its records, as ``scan`` does)."""
     from inseg_log.errors import RecordingError
-    from inseg_log.recorder.scan import open_chunk
 
-    _, bad = open_chunk(record[9:], -1, offset)
-    if bad is not None:
+    reason = _chunk_damage(record)
+    if reason == "":  # no CRC to check: decode the records
+        from inseg_log.recorder.scan import open_chunk
+
+        _, bad = open_chunk(record[9:], -1, offset)
+        reason = bad.reason if bad is not None else None
+    if reason is not None:
         raise RecordingError(
-            f"{path}: corrupt data: chunk at byte {offset}: {bad.reason}; "
+            f"{path}: corrupt data: chunk at byte {offset}: {reason}; "
             f"`inseg-log recover {path} -o FIXED.mcap` salvages the intact chunks"
         )
+
+
+_CHUNK_HEAD = struct.Struct("<QQQIi")  # start, end, uncompressed size, CRC, compression length
+
+
+def _chunk_damage(record: bytes) -> str | None:
+    """Why a Chunk record (opcode, length, body) is damaged, None when its data decompresses to
+    its size and CRC, "" when it has no CRC (then only decoding can tell)."""
+    try:
+        _, _, size, crc, name_len = _CHUNK_HEAD.unpack_from(record, 9)
+        pos = 9 + _CHUNK_HEAD.size
+        compression = record[pos : pos + name_len].decode()
+        (data_len,) = struct.unpack_from("<Q", record, pos + name_len)
+        start = pos + name_len + 8
+        data = memoryview(record)[start : start + data_len]
+        if name_len < 0 or len(data) != data_len:
+            raise ValueError("truncated")
+    except (struct.error, ValueError, UnicodeDecodeError) as exc:
+        return f"unreadable chunk header ({type(exc).__name__})"
+    if crc == 0:
+        return ""
+    try:
+        if compression == "zstd":
+            import zstandard
+
+            raw = zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+        elif compression == "lz4":
+            import lz4.frame
+
+            raw = lz4.frame.decompress(data)
+        elif compression == "":
+            raw = data
+        else:
+            return f"unknown compression {compression!r}"
+    except Exception as exc:  # zstd/lz4 errors
+        return f"cannot decompress {compression} data ({type(exc).__name__})"
+    if len(raw) != size or zlib.crc32(raw) != crc & 0xFFFFFFFF:
+        return "CRC mismatch (the chunk's data is damaged)"
+    return None
