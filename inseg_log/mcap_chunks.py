@@ -78,6 +78,40 @@ def _use_levelled_zstd() -> None:
         writer_module.zstandard = _LevelledZstd(zstd)
 
 
+try:  # ISA-L's CRC32 (the same polynomial and values as zlib's), ~30x faster
+    from isal.isal_zlib import crc32 as _fast_crc32
+except ImportError:  # pragma: no cover - isal is a dependency; zlib is the fallback
+    _fast_crc32 = zlib.crc32
+
+
+def crc32(data: Any, value: int = 0) -> int:
+    """zlib.crc32 of ``data`` (continuing ``value``), computed by ISA-L when installed."""
+    return _fast_crc32(data, value)
+
+
+class _FastCrcZlib:
+    """``zlib`` with ``crc32`` from ISA-L (every other attribute forwarded)."""
+
+    crc32 = staticmethod(crc32)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(zlib, name)
+
+
+def _use_fast_crc() -> None:
+    """Make the ``mcap`` writer and stream reader compute chunk CRCs with ``crc32``
+    (idempotent; the values are zlib's, so files are unchanged)."""
+    import mcap.stream_reader as reader_module
+    import mcap.writer as writer_module
+
+    for module in (writer_module, reader_module):
+        if not isinstance(getattr(module, "zlib", None), _FastCrcZlib):
+            module.zlib = _FastCrcZlib()
+
+
+_use_fast_crc()
+
+
 class _JoinedRecords:
     """The ``mcap`` RecordBuilder interface over a list of byte strings joined once at ``end``.
 
@@ -475,6 +509,6 @@ def _chunk_damage(record: bytes) -> str | None:
             return f"unknown compression {compression!r}"
     except Exception as exc:  # zstd/lz4 errors
         return f"cannot decompress {compression} data ({type(exc).__name__})"
-    if len(raw) != size or zlib.crc32(raw) != crc & 0xFFFFFFFF:
+    if len(raw) != size or crc32(raw) != crc & 0xFFFFFFFF:
         return "CRC mismatch (the chunk's data is damaged)"
     return None

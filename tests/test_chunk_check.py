@@ -40,3 +40,20 @@ def test_intact_chunks_pass_and_damage_is_named() -> None:
     assert _chunk_damage(_record(data, "zstd")[:40]).startswith("unreadable chunk header")
     wrong = _record(data, "", crc=zlib.crc32(data) ^ 1)
     assert _chunk_damage(wrong) == "CRC mismatch (the chunk's data is damaged)"
+
+
+def test_fast_crc32_is_zlibs_and_drives_mcaps_chunk_crcs() -> None:
+    import os
+
+    import mcap.stream_reader
+    import mcap.writer
+
+    from inseg_log.mcap_chunks import crc32
+
+    data = os.urandom(100_003)
+    assert crc32(data) == zlib.crc32(data)
+    assert crc32(data[5000:], crc32(data[:5000])) == zlib.crc32(data)
+    assert crc32(memoryview(data)[7:]) == zlib.crc32(data[7:])
+    assert mcap.writer.zlib.crc32(data) == zlib.crc32(data)
+    assert mcap.stream_reader.zlib.crc32(data) == zlib.crc32(data)
+    assert mcap.writer.zlib.compress(b"x" * 100) == zlib.compress(b"x" * 100)  # rest: zlib's
