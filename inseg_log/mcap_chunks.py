@@ -16,6 +16,7 @@ still without decoding).
 
 from __future__ import annotations
 
+import json
 import struct
 import zlib
 from collections.abc import Callable, Iterator, Mapping
@@ -37,6 +38,10 @@ LAYOUT_METADATA = "inseg_log.chunk_layout"
 LAYOUT = "one-channel-per-chunk/1"
 
 _MESSAGE_INDEX_OPCODE = 0x07
+#: Metadata record (key ``json``: [[chunk offset, record length, CRC32 of the record], ...]) that
+#: ``GroupedWriter`` writes at the end: a chunk copied as bytes is checked by one CRC of its
+#: record instead of a decompression (~3 ms a frame at 200 frames of 7-Scenes).
+CHUNK_CRC_METADATA = "inseg_log.chunk_record_crc"
 #: Private attributes of ``mcap.writer.Writer`` this module drives (checked at construction).
 _PRIVATE = (
     "_Writer__chunk_builder",
@@ -119,12 +124,14 @@ class _JoinedRecords:
     chunk fills; a chunk of 1-2 MB a frame cost ~1 ms of copying. Same bytes out.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, on_chunk: Callable[[int], None] | None = None) -> None:
         self._parts: list[bytes] = []
         self._count = 0
         self._start = 0
         self._start_count = 0
         self._opcode = 0
+        #: Called with the CRC32 of every Chunk record's bytes (opcode to end) once it is built.
+        self._on_chunk = on_chunk
 
     @property
     def count(self) -> int:
@@ -138,6 +145,11 @@ class _JoinedRecords:
     def finish_record(self) -> None:
         length = self._count - self._start_count - 9
         self._parts[self._start] = struct.pack("<BQ", self._opcode, length)
+        if self._opcode == _CHUNK_OPCODE and self._on_chunk is not None:
+            crc = 0
+            for part in self._parts[self._start :]:
+                crc = crc32(part, crc)
+            self._on_chunk(crc)
 
     def write(self, data: bytes | bytearray | memoryview) -> None:
         if not isinstance(data, bytes):
@@ -170,6 +182,7 @@ class _JoinedRecords:
 
 _MESSAGE_HEADER = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
 _MESSAGE_OPCODE = 0x05
+_CHUNK_OPCODE = 0x06
 
 
 class _JoinedChunkBuilder(ChunkBuilder):
@@ -236,6 +249,7 @@ class RawChunk:
     record: bytes
     message_indexes: bytes
     counts: dict[int, int]
+    record_crc: int | None = None
 
     @property
     def message_count(self) -> int:
@@ -275,7 +289,11 @@ class GroupedWriter(McapWriter):
         missing = [name for name in _PRIVATE if not hasattr(self, name)]
         if missing:  # pragma: no cover - another mcap version
             raise RuntimeError(f"mcap writer internals changed: no {', '.join(missing)}")
-        self._Writer__record_builder = _JoinedRecords()  # chunk records copied once, not grown
+        #: CRC32 of every chunk record written or copied, in chunk-index order (see
+        #: ``CHUNK_CRC_METADATA``): a replay checks a chunk it copies by this CRC alone.
+        self._record_crcs: list[int] = []
+        # chunk records copied once, not grown
+        self._Writer__record_builder = _JoinedRecords(on_chunk=self._record_crcs.append)
         self._group_of = group_of
         self._idle: ChunkBuilder = self._Writer__chunk_builder  # stays empty
         self._builders: dict[str, ChunkBuilder] = {}
@@ -343,6 +361,13 @@ class GroupedWriter(McapWriter):
 
     def finish(self) -> None:
         self._finalize_all()
+        indices = self._Writer__chunk_indices
+        if indices and len(self._record_crcs) == len(indices):
+            rows = [
+                [c.chunk_start_offset, c.chunk_length, crc]
+                for c, crc in zip(indices, self._record_crcs, strict=True)
+            ]
+            self.add_metadata(CHUNK_CRC_METADATA, {"json": json.dumps(rows, separators=(",", ":"))})
         super().finish()
 
     # -- verbatim copy ----------------------------------------------------------------------
@@ -353,6 +378,8 @@ class GroupedWriter(McapWriter):
         stream = self._Writer__stream
         start = stream.tell()
         stream.write(chunk.record)
+        known = chunk.record_crc
+        self._record_crcs.append(known if known is not None else crc32(chunk.record))
         stream.write(chunk.message_indexes)
         old = chunk.index
         shift = start - old.chunk_start_offset
@@ -411,6 +438,7 @@ class ChunkFile:
                 ch.topic: cid for cid, ch in summary.channels.items()
             }
             self.grouped = metadata.get(LAYOUT_METADATA, {}).get("layout") == LAYOUT
+            self.record_crcs = _record_crcs(metadata)
         except BaseException:
             self._stream.close()
             raise
@@ -443,8 +471,16 @@ class ChunkFile:
         counts = _message_counts(indexes) if indexes else {}
         if len(record) != index.chunk_length:
             raise ValueError(f"{self.path}: truncated chunk at {index.chunk_start_offset}")
-        _check_chunk(self.path, record, index.chunk_start_offset)  # never copy damage on
-        return RawChunk(index=index, record=record, message_indexes=indexes, counts=counts)
+        # never copy damage on: the record's CRC as written when the file has it, else (or when
+        # it differs: a file rewritten by another tool) decompression and the data CRC
+        known = self.record_crcs.get(index.chunk_start_offset)
+        crc = crc32(record) if known is not None and known[0] == len(record) else None
+        if crc is None or crc != known[1]:
+            _check_chunk(self.path, record, index.chunk_start_offset)
+            crc = None
+        return RawChunk(
+            index=index, record=record, message_indexes=indexes, counts=counts, record_crc=crc
+        )
 
     def messages(self, index: ChunkIndex) -> Iterator[Message]:
         """The chunk's Message records (decompressed, payloads not decoded), in file order."""
@@ -454,6 +490,18 @@ class ChunkFile:
         for record in breakup_chunk(chunk, validate_crc=True):
             if isinstance(record, Message):
                 yield record
+
+
+def _record_crcs(metadata: Mapping[str, Any]) -> dict[int, tuple[int, int]]:
+    """chunk offset -> (record length, CRC32) from ``CHUNK_CRC_METADATA``; {} when absent or
+    unreadable (then every copied chunk is checked by decompression)."""
+    text = metadata.get(CHUNK_CRC_METADATA, {}).get("json")
+    if not text:
+        return {}
+    try:
+        return {int(o): (int(n), int(c)) for o, n, c in json.loads(text)}
+    except (ValueError, TypeError):
+        return {}
 
 
 def _check_chunk(path: Path, record: bytes, offset: int) -> None:

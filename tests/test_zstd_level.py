@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import zlib
 from io import BytesIO
 
 import numpy as np
@@ -65,9 +67,19 @@ def test_joined_builders_write_the_bytes_of_mcaps_own(monkeypatch) -> None:
     messages.append((1, bytearray(b"mutable")))
     ours = _write(messages)
     monkeypatch.setattr(mcap_chunks, "_JoinedChunkBuilder", ChunkBuilder)
-    monkeypatch.setattr(mcap_chunks, "_JoinedRecords", RecordBuilder)
+    monkeypatch.setattr(mcap_chunks, "_JoinedRecords", lambda on_chunk=None: RecordBuilder())
     theirs = _write(messages)
-    assert ours == theirs
+
+    def chunks(data: bytes) -> list[tuple[int, bytes]]:
+        summary = make_reader(BytesIO(data)).get_summary()
+        spans = [(c.chunk_start_offset, c.chunk_length) for c in summary.chunk_indexes]
+        return [(o, data[o : o + n]) for o, n in spans]
+
+    assert len(chunks(ours)) > 3 and chunks(ours) == chunks(theirs)
+    # ours adds one metadata record: each chunk record's CRC32 (offset, length, crc)
     reader = make_reader(BytesIO(ours))
+    meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    rows = json.loads(meta[mcap_chunks.CHUNK_CRC_METADATA]["json"])
+    assert rows == [[o, len(r), zlib.crc32(r)] for o, r in chunks(ours)]
     got = sorted((m.sequence, bytes(m.data)) for _, _, m in reader.iter_messages())
     assert got == [(i, bytes(d)) for i, (_, d) in enumerate(messages)]
