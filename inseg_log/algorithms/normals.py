@@ -397,7 +397,7 @@ def frame_geometry(
         normals = window_normals(
             point_normals, normal_valid, v, config.normal_window, config.edge_preserving
         )
-        point_normals = np.where(normal_valid[..., None], point_normals, 0.0).astype(np.float32)
+        point_normals[~normal_valid] = 0.0  # pixels the window dropped (ours: a fresh array)
     return FrameGeometry(valid, vertices, normals, normal_valid, point_normals)
 
 
