@@ -343,6 +343,10 @@ class SegmentFeatures:
             getattr(self, "_" + name)[last] = 0
         self._n = last
 
+    def sorted_labels(self) -> np.ndarray:
+        """(L,) int64 the labels held, ascending (``table().labels`` without the table)."""
+        return np.sort(self._labels[: self._n])
+
     def table(self) -> SegmentTable:
         """Current per-segment features, labels ascending (see :class:`SegmentTable`)."""
         order = np.argsort(self._labels[: self._n], kind="stable")

@@ -89,11 +89,11 @@ class FeatureUpdateStage(Stage):
             rendered, probs, entropy, np.zeros((n, 1), np.float32), np.zeros(n, bool)
         )
         self._update_shape(geo_msg, geo_labels, pose_matrix(inputs[POSE]))
-        live = set(unpack_array(labels_msg.labels).tolist())
+        live = unpack_array(labels_msg.labels).astype(np.int64)
         for store in self._stores:
-            for label in store.table().labels.tolist():
-                if label not in live:
-                    store.remove(int(label))
+            held = store.sorted_labels()
+            for label in held[~np.isin(held, live)].tolist():  # ascending, as before
+                store.remove(int(label))
         table = self.store.table()
         mean_probs = self.probs.table().cnn_mean
         shape = _rows_of(self.shape.table(), table.labels)
