@@ -331,10 +331,13 @@ def _iterate(
     beta: float,
     iterations: int,
 ) -> None:
+    """``iterations`` assignment steps, the centres updated between them (``labels`` in place;
+    the centres after the last assignment are never used, so they are not recomputed)."""
     dist = np.empty(labels.shape, dtype=np.float32)
-    for _ in range(iterations):
+    for it in range(iterations):
         assign_pixels(planes, centres, window, color_weight, alpha, beta, labels, dist)
-        _update_centres(planes, labels, centres)
+        if it + 1 < iterations:
+            _update_centres(planes, labels, centres)
 
 
 @njit(cache=True, nogil=True)
