@@ -32,7 +32,11 @@ def test_tracking_stays_within_2cm_of_ground_truth(seed: int) -> None:
 
 def test_static_motion_model_drifts_where_the_view_is_planar() -> None:
     """Seed 0 looks at a wall meeting the floor around frame 10: translation along that edge is
-    unconstrained, and ICP started from 'no motion' slides (why constant velocity is default)."""
-    est, gt, _ = _track(0, 16, motion_model="static", icp_damping=0.0)
+    unconstrained, and geometric ICP started from 'no motion' slides (why constant velocity is
+    default); the photometric term, which steps in where the geometry is weak, holds it."""
+    est, gt, _ = _track(0, 16, motion_model="static", icp_damping=0.0, photometric_weight=0.0)
     error = np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1)
     assert error.max() > 0.05
+    est, gt, failures = _track(0, 16, motion_model="static", icp_damping=0.0)
+    error = np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1)
+    assert failures == 0 and error.max() < 0.02

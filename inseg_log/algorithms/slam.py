@@ -4,8 +4,10 @@ The paper uses InfiniTAM v3 with a surfel map. Here the map is a voxel-block TSD
 (:class:`~inseg_log.algorithms.slam_map.LabelledTsdfMap`, Open3D's hashed ``VoxelBlockGrid``)
 whose voxels carry segment labels, and tracking is KinectFusion-style frame-to-model projective
 point-to-plane ICP (:mod:`~inseg_log.algorithms.slam_icp`) against the map ray-cast at the
-previous pose. Open3D's own odometry is not used because its multi-threaded reductions are not
-bit-reproducible run to run; integration and ray casting are per-voxel/per-pixel and are.
+previous pose, with a photometric term (intensity residuals against the frame the render was
+made for) that steps in where the geometry is weakly constrained. Open3D's own odometry is not
+used because its multi-threaded reductions are not bit-reproducible run to run; integration and
+ray casting are per-voxel/per-pixel and are.
 
 Per frame (:meth:`DenseSlam.step`):
 1. depth outside [depth_min, depth_max] is dropped; vertex and normal maps are computed;
@@ -29,7 +31,12 @@ import open3d as o3d
 import open3d.core as o3c
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from inseg_log.algorithms.slam_icp import icp_point_to_plane, vertex_normal_maps
+from inseg_log.algorithms.slam_icp import (
+    PhotometricTerm,
+    icp_point_to_plane,
+    intensity,
+    vertex_normal_maps,
+)
 from inseg_log.algorithms.slam_keyframes import KeyframeStore, frame_code, pose_distance
 from inseg_log.algorithms.slam_map import LabelledTsdfMap, ModelRender
 from inseg_log.frame import Intrinsics
@@ -78,6 +85,39 @@ class SlamConfig(BaseModel):
         description="ICP starts from the last frame-to-frame motion (constant velocity) or from "
         "no motion; with planar views (a wall meeting the floor) the start decides where the "
         "unconstrained directions end up.",
+    )
+    photometric_weight: float = Field(
+        1.0,
+        ge=0,
+        description="Weight (per correspondence, relative to point-to-plane) of the photometric "
+        "term of tracking: intensity residuals of the model's points between the frame the "
+        "model was rendered for and the current frame (dense RGB-D odometry, Kerl et al. 2013). "
+        "Texture holds the directions planar geometry leaves free. 0 = geometric ICP only.",
+    )
+    photometric_levels: int = Field(
+        3, ge=1, description="The photometric term is used at this many finest ICP levels."
+    )
+    photometric_max_residual: float = Field(
+        0.2, gt=0, le=1, description="Intensity residuals (0-1 scale) above this are outliers."
+    )
+    photometric_blur: float = Field(
+        0.5,
+        ge=0,
+        description="At source stride s both images are smoothed by a Gaussian of this x s "
+        "pixels (a blurred pyramid: coarse levels see coarse texture).",
+    )
+    photometric_mask_edges: bool = Field(
+        True,
+        description="Leave out of the photometric term the model points within two blur sigmas "
+        "of a depth discontinuity (`normal_max_rel_jump`) or hole of the render: colour there "
+        "mixes foreground and background.",
+    )
+    photometric_below_eig: float | None = Field(
+        1e-2,
+        gt=0,
+        description="The photometric term is weighted by max(0, 1 - e / this), e = smallest "
+        "eigenvalue of the point-to-plane J^T J / n at that iteration: it comes in only where "
+        "the geometry is weakly constrained (a wall, a floor edge). None = always at full weight.",
     )
     normal_max_rel_jump: float = Field(
         0.05, gt=0, description="Depth jump (fraction of depth) that breaks a normal."
@@ -232,6 +272,11 @@ class DenseSlam:
         # the ICP moved the motion model's prediction.
         self._last_min_eig = 0.0
         self._last_correction = (0.0, 0.0)
+        # Intensity (H, W) of the frame at whose pose self._model was ray-cast: the reference of
+        # the photometric term (None = no such frame).
+        self._ref_intensity: np.ndarray | None = None
+        # Intensity of the frame being stepped (None outside step or when the term is off).
+        self._photo: np.ndarray | None = None
 
     # -- label store interface used by the 3D segmentation map -------------------------------
     def read_labels(self, element_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -253,7 +298,7 @@ class DenseSlam:
         """Track and fuse one RGB-D frame.
 
         Args:
-            color: (H, W, 3) uint8 RGB (validated; tracking is geometric only).
+            color: (H, W, 3) uint8 RGB (the photometric term of tracking, keyframe codes).
             depth: (H, W) float32 metres, 0 = missing.
             intrinsics: camera intrinsics with width W and height H.
             gt_pose: (4, 4) camera-to-world ground truth, used for frame 0 and when
@@ -285,6 +330,7 @@ class DenseSlam:
         k = intrinsics.matrix()
         vertex, normal, valid = vertex_normal_maps(depth, k, cfg.normal_max_rel_jump)
         n_valid = int(valid.sum())
+        self._photo = intensity(color) if cfg.photometric_weight > 0 else None
 
         fitness, rmse = float("nan"), float("nan")
         ok, reason, keyframe = True, "", -1
@@ -336,9 +382,12 @@ class DenseSlam:
             self._pose = np.array(pose, np.float64)
             self._blocks = self._view_blocks(depth, k, self._pose)
             self._model = self._render(w, h, k)
+            self._set_reference()
         elif self._model is None:
             self._pose = np.array(pose, np.float64)
             self._model = self._empty_render(w, h)
+            self._ref_intensity = None
+        self._photo = None
         assert self._model is not None and self._pose is not None
         return SlamResult(
             pose=self._pose.copy(),
@@ -367,6 +416,25 @@ class DenseSlam:
             element_index=np.full((hh, ww), -1, np.int64),
         )
 
+    def _set_reference(self) -> None:
+        """The current frame becomes the photometric reference of the render just made."""
+        if self._photo is None or self._model is None:
+            self._ref_intensity = None
+            return
+        self._ref_intensity = self._photo
+
+    def _photometric_term(self, k: np.ndarray) -> PhotometricTerm | None:
+        cfg = self.config
+        model, ref = self._model, self._ref_intensity
+        if self._photo is None or model is None or ref is None or ref.shape != self._photo.shape:
+            return None
+        return PhotometricTerm(
+            model.vertex, ref, self._photo, k, cfg.photometric_weight, cfg.photometric_levels,
+            cfg.photometric_max_residual, cfg.render_stride,
+            below_eig=cfg.photometric_below_eig, blur=cfg.photometric_blur,
+            max_rel_jump=cfg.normal_max_rel_jump if cfg.photometric_mask_edges else None,
+        )  # fmt: skip
+
     def _track(
         self, vertex: np.ndarray, normal: np.ndarray, valid: np.ndarray, n_valid: int, k: np.ndarray
     ) -> tuple[np.ndarray, bool, str, float, float]:
@@ -382,7 +450,7 @@ class DenseSlam:
             vertex, normal, valid, self._model.vertex, self._model.normal,
             render_intrinsics(k, cfg.render_stride), init, cfg.icp_strides,
             cfg.icp_iterations, cfg.icp_max_dist, cfg.icp_min_cos, cfg.icp_min_step,
-            cfg.icp_damping,
+            cfg.icp_damping, self._photometric_term(k),
         )  # fmt: skip
         fitness = n_in / max(n_src, 1)
         self._last_min_eig = min_eig
@@ -484,6 +552,7 @@ class DenseSlam:
         # Open3D returns the frustum blocks in a thread-dependent order: keep a canonical one.
         self._blocks = np.ascontiguousarray(keys[np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))])
         self._model = self._render(w, h, k)
+        self._set_reference()
 
     def _render(
         self, w: int, h: int, k: np.ndarray, blocks: np.ndarray | None = None,
@@ -522,6 +591,9 @@ class DenseSlam:
             out["model/depth"] = self._model.depth.copy()
             out["model/vertex"] = self._model.vertex.copy()
             out["model/normal"] = self._model.normal.copy()
+        out["has_ref_intensity"] = np.array(self._ref_intensity is not None)
+        if self._ref_intensity is not None:
+            out["ref_intensity"] = self._ref_intensity.copy()
         return out
 
     def restore(self, state: dict[str, np.ndarray]) -> None:
@@ -543,6 +615,11 @@ class DenseSlam:
         self._state = _STATES[int(state["state"])] if "state" in state else "tracking"
         self._fails = int(state["fails"]) if "fails" in state else 0
         self.keyframes.restore({k[10:]: v for k, v in state.items() if k.startswith("keyframes/")})
+        # Snapshots from before the photometric term restore without a reference: the next
+        # frame is then tracked geometrically only.
+        has_ref = "has_ref_intensity" in state and bool(state["has_ref_intensity"])
+        self._ref_intensity = np.array(state["ref_intensity"], np.float32) if has_ref else None
+        self._photo = None
         self._model = None
         if bool(state["has_model"]):
             depth = np.array(state["model/depth"], np.float32)

@@ -4,10 +4,17 @@ Implements the tracking half of KinectFusion (Newcombe et al., ISMAR 2011, sec. 
 current frame's vertices are associated to the model's ray-cast vertex/normal maps by
 projection and the point-to-plane error is minimised by Gauss-Newton on SE(3). The normal
 equations are accumulated serially in float64 so the result is bit-identical run to run.
+
+An optional photometric term (:class:`PhotometricTerm`) adds, at the finest levels, the
+intensity residuals of the model's points between the reference image (the frame at whose pose
+the model was ray-cast) and the current image, as in dense RGB-D odometry (Steinbruecker et al.,
+ICCV-W 2011; Kerl et al., ICRA 2013) and Open3D's hybrid odometry: texture constrains the
+directions that planar geometry leaves free (a camera sliding along a wall).
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from numba import njit
 
@@ -146,6 +153,212 @@ def _normal_equations(
     return ata, atb, n_in, sse
 
 
+@njit(cache=True, nogil=True)
+def _photometric_equations(
+    ref_v, ref_i, stride, rot, trans, image, grad_x, grad_y, fx, fy, cx, cy, max_residual
+):
+    # ref_v: reference points in the target camera; (rot, trans) maps source -> target, so a
+    # reference point p is q = rot^T (p - trans) in the source (current) camera. Residual
+    # I_cur(pi(q)) - I_ref, bilinear; twist = left perturbation of the source -> target map.
+    h, w = image.shape
+    ata = np.zeros((6, 6), np.float64)
+    atb = np.zeros(6, np.float64)
+    j = np.zeros(6, np.float64)
+    n = 0
+    for v in range(0, ref_v.shape[0], stride):
+        for u in range(0, ref_v.shape[1], stride):
+            pz = ref_v[v, u, 2]
+            if pz <= 0.0:
+                continue
+            px, py = ref_v[v, u, 0], ref_v[v, u, 1]
+            dx, dy, dz = px - trans[0], py - trans[1], pz - trans[2]
+            qx = rot[0, 0] * dx + rot[1, 0] * dy + rot[2, 0] * dz
+            qy = rot[0, 1] * dx + rot[1, 1] * dy + rot[2, 1] * dz
+            qz = rot[0, 2] * dx + rot[1, 2] * dy + rot[2, 2] * dz
+            if qz <= 0.0:
+                continue
+            x = fx * qx / qz + cx
+            y = fy * qy / qz + cy
+            if not (0.0 <= x < w - 1.0 and 0.0 <= y < h - 1.0):
+                continue
+            x0, y0 = int(x), int(y)
+            ax, ay = x - x0, y - y0
+            w00, w10 = (1.0 - ax) * (1.0 - ay), ax * (1.0 - ay)
+            w01, w11 = (1.0 - ax) * ay, ax * ay
+            ic = (
+                w00 * image[y0, x0] + w10 * image[y0, x0 + 1]
+                + w01 * image[y0 + 1, x0] + w11 * image[y0 + 1, x0 + 1]
+            )  # fmt: skip
+            r = ic - ref_i[v, u]
+            if abs(r) > max_residual:
+                continue
+            gx = (
+                w00 * grad_x[y0, x0] + w10 * grad_x[y0, x0 + 1]
+                + w01 * grad_x[y0 + 1, x0] + w11 * grad_x[y0 + 1, x0 + 1]
+            )  # fmt: skip
+            gy = (
+                w00 * grad_y[y0, x0] + w10 * grad_y[y0, x0 + 1]
+                + w01 * grad_y[y0 + 1, x0] + w11 * grad_y[y0 + 1, x0 + 1]
+            )  # fmt: skip
+            iz = 1.0 / qz
+            jq0 = gx * fx * iz  # d r / d q
+            jq1 = gy * fy * iz
+            jq2 = -(gx * fx * qx + gy * fy * qy) * iz * iz
+            # dq/dxi = rot^T [p^ | -I]; with a = rot jq: dr/domega = a x p, dr/dupsilon = -a.
+            a0 = rot[0, 0] * jq0 + rot[0, 1] * jq1 + rot[0, 2] * jq2
+            a1 = rot[1, 0] * jq0 + rot[1, 1] * jq1 + rot[1, 2] * jq2
+            a2 = rot[2, 0] * jq0 + rot[2, 1] * jq1 + rot[2, 2] * jq2
+            j[0] = a1 * pz - a2 * py
+            j[1] = a2 * px - a0 * pz
+            j[2] = a0 * py - a1 * px
+            j[3] = -a0
+            j[4] = -a1
+            j[5] = -a2
+            for a in range(6):
+                atb[a] -= j[a] * r
+                for b in range(a, 6):
+                    ata[a, b] += j[a] * j[b]
+            n += 1
+    for a in range(6):
+        for b in range(a):
+            ata[a, b] = ata[b, a]
+    return ata, atb, n
+
+
+def intensity(color: np.ndarray) -> np.ndarray:
+    """(H, W) float32 intensity in [0, 1]: Rec. 601 luma of an (H, W, 3) uint8 RGB image."""
+    gray = (color.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)) / 255.0
+    return np.ascontiguousarray(gray, np.float32)
+
+
+def intensity_gradients(gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """x and y gradients (H, W) float32 per pixel of an intensity image (3x3 Sobel / 8)."""
+    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3) / np.float32(8.0)
+    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3) / np.float32(8.0)
+    return gx, gy
+
+
+def blurred(gray: np.ndarray, sigma: float) -> np.ndarray:
+    """``gray`` smoothed by a Gaussian of ``sigma`` pixels (returned as is for sigma 0)."""
+    if sigma <= 0:
+        return gray
+    return cv2.GaussianBlur(gray, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+
+
+def smooth_surface_mask(depth: np.ndarray, max_rel_jump: float, radius: int = 0) -> np.ndarray:
+    """(h, w) bool: pixels farther than ``radius`` pixels from any hole or depth discontinuity.
+
+    A discontinuity is a pair of 8-neighbours whose depths differ by more than ``max_rel_jump``
+    x depth; image borders count as holes. Next to an occlusion boundary a pixel's (blurred)
+    colour mixes foreground and background, which move differently: no photometric constancy.
+    """
+    h, w = depth.shape
+    ok = np.zeros((h, w), np.uint8)
+    if h < 3 or w < 3:
+        return ok.astype(bool)
+    c = depth[1:-1, 1:-1]
+    inner = c > 0
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            if dv or du:
+                nb = depth[1 + dv : h - 1 + dv, 1 + du : w - 1 + du]
+                inner &= (nb > 0) & (np.abs(nb - c) <= max_rel_jump * c)
+    ok[1:-1, 1:-1] = inner
+    if radius > 0:
+        size = 2 * radius + 1
+        ok = cv2.erode(ok, np.ones((size, size), np.uint8), borderValue=0)
+    return ok.astype(bool)
+
+
+class PhotometricTerm:
+    """The photometric term of :func:`icp_point_to_plane`.
+
+    Coarse to fine like the geometric levels: at source stride ``s`` both images are smoothed
+    by a Gaussian of ``blur * s`` pixels (a blurred image pyramid at full resolution: the
+    linearisation of the intensity only holds within about a texture period), built lazily the
+    first time a level needs it. Reference points within two sigmas of a hole or a depth
+    discontinuity of the reference view (:func:`smooth_surface_mask`) are left out.
+
+    Args:
+        ref_vertex: (h, w, 3) float32 reference points in the target (model) camera, 0 = none
+            (the model render's vertex map); reference pixel (j, i) is image pixel
+            (``ref_step`` * j, ``ref_step`` * i).
+        ref_image: (H, W) float32 intensity in [0, 1] of the reference frame (the frame at
+            whose pose the model was ray-cast).
+        image: (H, W) float32 current intensity in [0, 1] (:func:`intensity`).
+        intrinsics: (3, 3) camera matrix of both images.
+        weight: weight per correspondence relative to the point-to-plane term: the
+            photometric normal equations are scaled by ``weight * n_geometric / n_photometric``.
+        levels: applied at the last (finest) ``levels`` ICP levels.
+        max_residual: intensity residuals larger than this are outliers (occlusion, specular).
+        ref_step: image pixels per reference pixel; at source stride ``s`` every
+            ``max(s // ref_step, 1)``-th reference pixel is used.
+        min_count: fewer photometric correspondences than this = the term is left out.
+        below_eig: ``None``, or the term's weight is scaled by ``max(0, 1 - e / below_eig)``
+            where ``e`` is the smallest eigenvalue of the point-to-plane normal matrix / inliers
+            at that iteration: texture then only steps in where geometry is weakly constrained.
+        blur: Gaussian sigma per unit of source stride (0 = no smoothing).
+        max_rel_jump: depth jump (fraction of depth) between neighbouring reference pixels
+            that marks an occlusion boundary (``None`` = no masking).
+    """
+
+    def __init__(
+        self, ref_vertex: np.ndarray, ref_image: np.ndarray, image: np.ndarray,
+        intrinsics: np.ndarray, weight: float, levels: int = 1, max_residual: float = 0.2,
+        ref_step: int = 1, min_count: int = 100, below_eig: float | None = None,
+        blur: float = 0.0, max_rel_jump: float | None = None,
+    ) -> None:  # fmt: skip
+        self.ref_vertex, self.ref_image, self.image = ref_vertex, ref_image, image
+        self.intrinsics = np.asarray(intrinsics, np.float64)
+        self.weight, self.levels, self.max_residual = float(weight), int(levels), max_residual
+        self.ref_step, self.min_count, self.below_eig = int(ref_step), min_count, below_eig
+        self.blur, self.max_rel_jump = float(blur), max_rel_jump
+        self._pyramid: dict[int, tuple[np.ndarray, ...]] = {}
+
+    def replace(self, **changes: object) -> PhotometricTerm:
+        """A copy with some constructor arguments changed."""
+        args = {k: getattr(self, k) for k in (
+            "ref_vertex", "ref_image", "image", "intrinsics", "weight", "levels",
+            "max_residual", "ref_step", "min_count", "below_eig", "blur", "max_rel_jump",
+        )}  # fmt: skip
+        args.update(changes)
+        return PhotometricTerm(**args)  # type: ignore[arg-type]
+
+    def gate(self, ata: np.ndarray, n_in: int) -> float:
+        """Weight factor in [0, 1] of the term for point-to-plane normal matrix ``ata``."""
+        if self.below_eig is None:
+            return 1.0
+        min_eig = float(np.linalg.eigvalsh(ata)[0]) / max(n_in, 1)
+        return max(0.0, 1.0 - min_eig / self.below_eig)
+
+    def level(self, stride: int) -> tuple[np.ndarray, ...]:
+        """(reference points (h, w, 3), their intensities (h, w), image, grad x, grad y) for
+        source stride ``stride``."""
+        if stride not in self._pyramid:
+            sigma = self.blur * stride
+            img = blurred(self.image, sigma)
+            ref = blurred(self.ref_image, sigma)[:: self.ref_step, :: self.ref_step]
+            h, w = self.ref_vertex.shape[:2]
+            vertex = self.ref_vertex
+            if self.max_rel_jump is not None:
+                radius = int(np.ceil(2.0 * sigma / self.ref_step))
+                keep = smooth_surface_mask(vertex[..., 2], self.max_rel_jump, radius)
+                vertex = np.where(keep[..., None], vertex, np.float32(0))
+            self._pyramid[stride] = (vertex, np.ascontiguousarray(ref[:h, :w]), img,
+                                     *intensity_gradients(img))  # fmt: skip
+        return self._pyramid[stride]
+
+    def equations(self, stride: int, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        """Normal equations (6, 6), (6,) and correspondence count at source->target ``t``."""
+        k = self.intrinsics
+        vertex, ref, img, gx, gy = self.level(stride)
+        return _photometric_equations(
+            vertex, ref, max(stride // self.ref_step, 1), t[:3, :3].copy(),
+            t[:3, 3].copy(), img, gx, gy, k[0, 0], k[1, 1], k[0, 2], k[1, 2],
+            float(self.max_residual),
+        )  # fmt: skip
+
+
 def se3_exp(xi: np.ndarray) -> np.ndarray:
     """Exponential map of a twist ``xi = (omega, upsilon)`` (6,) float64 to a (4, 4) transform."""
     omega, ups = xi[:3], xi[3:]
@@ -182,6 +395,7 @@ def icp_point_to_plane(
     min_cos: float,
     min_step: float = 1e-6,
     damping: float = 0.0,
+    photometric: PhotometricTerm | None = None,
 ) -> tuple[np.ndarray, int, int, float, float]:
     """Coarse-to-fine projective point-to-plane ICP (KinectFusion, Newcombe 2011, eq. 16-17).
 
@@ -198,6 +412,8 @@ def icp_point_to_plane(
         damping: Levenberg-Marquardt damping, as a multiple of the inlier count added to the
             normal matrix's diagonal: directions the geometry does not constrain (a camera
             sliding along a wall-floor edge) stay at ``init`` instead of drifting with noise.
+        photometric: optional intensity term added at the finest levels (``None`` = geometric
+            only, bit-identical to before the term existed).
 
     Returns:
         (transform (4, 4) float64, n_inliers at the final level, n_source at the final level,
@@ -209,7 +425,9 @@ def icp_point_to_plane(
     fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
     t = np.array(init, np.float64)
     n_in, sse, ata = 0, 0.0, np.zeros((6, 6))
-    for stride, iters, dist in zip(strides, iterations, max_dist, strict=True):
+    n_levels = len(strides)
+    for level, (stride, iters, dist) in enumerate(zip(strides, iterations, max_dist, strict=True)):
+        photo = photometric if photometric and level >= n_levels - photometric.levels else None
         for _ in range(iters):
             ata, atb, n_in, sse = _normal_equations(
                 src_vertex, src_normal, src_valid, stride, t[:3, :3].copy(), t[:3, 3].copy(),
@@ -217,6 +435,13 @@ def icp_point_to_plane(
             )  # fmt: skip
             if n_in < 6:
                 break
+            gate = photo.gate(ata, n_in) if photo is not None and photo.weight > 0 else 0.0
+            if photo is not None and gate > 0:
+                p_ata, p_atb, p_n = photo.equations(stride, t)
+                if p_n >= photo.min_count:
+                    scale = gate * photo.weight * n_in / p_n
+                    ata = ata + scale * p_ata
+                    atb = atb + scale * p_atb
             try:
                 xi = np.linalg.solve(ata + damping * n_in * np.eye(6), atb)
             except np.linalg.LinAlgError:
@@ -234,3 +459,82 @@ def icp_point_to_plane(
     rmse = float(np.sqrt(sse / n_in)) if n_in > 0 else float("inf")
     min_eig = float(np.linalg.eigvalsh(ata)[0] / n_in) if n_in > 0 else 0.0
     return t, int(n_in), n_src, rmse, min_eig
+
+
+def se3_adjoint(t: np.ndarray) -> np.ndarray:
+    """Adjoint (6, 6) of a (4, 4) transform for twists ``(omega, upsilon)``:
+    ``T exp(xi) T^-1 = exp(Ad_T xi)``."""
+    rot, trans = t[:3, :3], t[:3, 3]
+    hat = np.array(
+        [[0.0, -trans[2], trans[1]], [trans[2], 0.0, -trans[0]], [-trans[1], trans[0], 0.0]]
+    )
+    out = np.zeros((6, 6))
+    out[:3, :3] = rot
+    out[3:, :3] = hat @ rot
+    out[3:, 3:] = rot
+    return out
+
+
+def icp_point_to_plane_joint(
+    src_vertex: np.ndarray,
+    src_normal: np.ndarray,
+    src_valid: np.ndarray,
+    targets: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]],
+    init: np.ndarray,
+    strides: tuple[int, ...],
+    iterations: tuple[int, ...],
+    max_dist: tuple[float, ...],
+    min_cos: float,
+    min_step: float = 1e-6,
+    damping: float = 0.0,
+) -> tuple[np.ndarray, int, int, float, float]:
+    """Projective point-to-plane ICP against several targets at once (one Gauss-Newton).
+
+    The first target is the primary one (the model render); ``init`` and the result map the
+    source camera to its camera. Each target is ``(vertex (h, w, 3), normal (h, w, 3),
+    intrinsics (3, 3), offset (4, 4), weight)``: ``offset`` maps the primary target's camera to
+    this target's (identity for the primary), so that source -> target is ``offset @ rel``.
+    Each target's normal equations (left-multiplied twist in its own camera) are mapped by the
+    adjoint to one update ``rel <- rel exp(xi)`` in the source camera and summed with their
+    weights. Statistics (inliers, RMSE, smallest eigenvalue) are those of the primary target,
+    as in :func:`icp_point_to_plane`.
+    """
+    if not (len(strides) == len(iterations) == len(max_dist)):
+        raise ValueError("strides, iterations and max_dist must have one entry per level")
+    rel = np.array(init, np.float64)
+    for stride, iters, dist in zip(strides, iterations, max_dist, strict=True):
+        for _ in range(iters):
+            ata_sum, atb_sum, n_sum = np.zeros((6, 6)), np.zeros(6), 0.0
+            for tv, tn, tk, offset, weight in targets:
+                t = offset @ rel
+                k = np.asarray(tk, np.float64)
+                ata, atb, n_in, _ = _normal_equations(
+                    src_vertex, src_normal, src_valid, stride, t[:3, :3].copy(),
+                    t[:3, 3].copy(), tv, tn, k[0, 0], k[1, 1], k[0, 2], k[1, 2], dist, min_cos,
+                )  # fmt: skip
+                if n_in < 6:
+                    continue
+                ad = se3_adjoint(t)
+                ata_sum += weight * (ad.T @ ata @ ad)
+                atb_sum += weight * (ad.T @ atb)
+                n_sum += weight * n_in
+            if n_sum < 6:
+                break
+            try:
+                xi = np.linalg.solve(ata_sum + damping * n_sum * np.eye(6), atb_sum)
+            except np.linalg.LinAlgError:
+                break
+            rel = rel @ se3_exp(xi)
+            if float(np.linalg.norm(xi)) < min_step:
+                break
+    tv, tn, tk, _, _ = targets[0]
+    k = np.asarray(tk, np.float64)
+    stride, dist = strides[-1], max_dist[-1]
+    ata, _, n_in, sse = _normal_equations(
+        src_vertex, src_normal, src_valid, stride, rel[:3, :3].copy(), rel[:3, 3].copy(),
+        tv, tn, k[0, 0], k[1, 1], k[0, 2], k[1, 2], dist, min_cos,
+    )  # fmt: skip
+    n_src = int(src_valid[::stride, ::stride].sum())
+    rmse = float(np.sqrt(sse / n_in)) if n_in > 0 else float("inf")
+    min_eig = float(np.linalg.eigvalsh(ata)[0] / n_in) if n_in > 0 else 0.0
+    return rel, int(n_in), n_src, rmse, min_eig
