@@ -14,6 +14,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -172,6 +173,8 @@ class Recorder:
         self._since_restore: list[tuple[FrameContext, dict[str, Any]]] = []
         self._recorded_topics = {c.topic for c in self.pipeline.recorded_channels()}
         self._in_flight: FrameContext | None = None
+        self._writes: ThreadPoolExecutor | None = None  # the writer thread, see _process
+        self._pending: Future[None] | None = None  # the last processed frame being written
         self._closed = False
         self._stop = threading.Event()
 
@@ -225,20 +228,40 @@ class Recorder:
         except FrameSkipped as exc:
             self._rewind()
             self._in_flight = None
+            self.wait_written()  # the status channel keeps frame order
             self._write_status(ctx, processed=False, reason=f"stage {exc}"[:500])
             self.summary.failed_frames.append((ctx.index, str(exc)))
             return None
-        recorded = self._recorded_topics
         self._processed_count += 1
         self._since_restore.append((ctx, inputs))
         interval = self.config.recorder.snapshot_interval
-        snapshots = {}
+        states = None
         if interval and self._processed_count % interval == 0:
             states = self._stage_states()
-            snapshots = self.pipeline.snapshot_messages(ctx, states)
             self._restore_point, self._since_restore = states, []
         elif len(self._since_restore) >= RESTORE_INTERVAL:
             self._restore_point, self._since_restore = self._stage_states(), []
+        # Serialising, compressing and writing the frame (~8 ms a 7-Scenes frame) overlap the
+        # next frame's stages in the writer thread; one frame at a time, in frame order, so
+        # every channel's messages keep their order.
+        self.wait_written()
+        self._pending = self._writer_thread().submit(
+            self._write_outputs, ctx, result, states, frame_t0
+        )
+        self._in_flight = None
+        return result
+
+    def _write_outputs(
+        self,
+        ctx: FrameContext,
+        result: FrameResult,
+        states: dict[str, dict[str, np.ndarray]] | None,
+        frame_t0: float,
+    ) -> None:
+        """Write one processed frame's outputs, timings and snapshots, then its processed
+        status (in the writer thread; see ``_process``)."""
+        recorded = self._recorded_topics
+        snapshots = self.pipeline.snapshot_messages(ctx, states) if states is not None else {}
         with self._lock:
             for topic, message in result.outputs().items():
                 if topic in recorded:
@@ -250,10 +273,19 @@ class Recorder:
             self.writer.end_frame()
             for name, run in result.runs.items():
                 self.summary.stage_ms.setdefault(name, []).append(run.wall_ms)
-        self._in_flight = None
         self._write_status(ctx, processed=True)
         self.summary.frame_ms.append((time.perf_counter() - frame_t0) * 1e3)
-        return result
+
+    def _writer_thread(self) -> ThreadPoolExecutor:
+        if self._writes is None:
+            self._writes = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inseg-writer")
+        return self._writes
+
+    def wait_written(self) -> None:
+        """Wait until the last processed frame is written; re-raise its writing error."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            pending.result()
 
     def _stage_states(self) -> dict[str, dict[str, np.ndarray]]:
         """Every stateful stage's state now (the restore point of ``_rewind``).
@@ -313,10 +345,13 @@ class Recorder:
         t0 = time.perf_counter()
         failure: BaseException | None = None
         try:
-            if self.live:
-                self._run_live()
-            else:
-                self._run_offline()
+            try:
+                if self.live:
+                    self._run_live()
+                else:
+                    self._run_offline()
+            finally:
+                self._drain()
         except (KeyboardInterrupt, _Terminate):
             self._stop.set()
         except BaseException as exc:
@@ -339,6 +374,16 @@ class Recorder:
         except Exception as exc:  # e.g. the disk filled up while writing the index
             self._fail(exc, t0)
         return self.summary
+
+    def _drain(self) -> None:
+        """Finish writing the last processed frame and stop the writer thread; its writing
+        error, if any, is raised (after the thread has stopped)."""
+        try:
+            self.wait_written()
+        finally:
+            if self._writes is not None:
+                self._writes.shutdown(wait=True)
+                self._writes = None
 
     def _finish(self, t0: float, failed: str = "") -> Path:
         self.summary.wall_s = time.perf_counter() - t0

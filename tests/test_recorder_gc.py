@@ -29,3 +29,27 @@ def test_heap_frozen_while_recording_only(tmp_path: Path) -> None:
     ).run_all()
     assert len(frozen) == 3 and min(frozen) > 1000
     assert gc.get_freeze_count() == 0
+
+
+def test_writer_thread_keeps_every_channel_in_frame_order(tmp_path: Path) -> None:
+    """Frames are written by the writer thread while the next one runs: in file order, each
+    channel's messages still come frame by frame, every frame is complete."""
+    from mcap.reader import make_reader
+
+    from inseg_log.config import build_config, pipeline_config_model
+
+    config = build_config(
+        overrides=["recorder.snapshot_interval=3"], model=pipeline_config_model(TABLE)
+    )
+    path = tmp_path / "run.mcap"
+    summary = Recorder(TinySource(10), config, path, stage_classes=TABLE).run_all()
+    assert summary.processed == 10 and len(summary.frame_ms) == 10
+    seen: dict[str, list[int]] = {}
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            seen.setdefault(channel.topic, []).append(message.sequence)
+    for topic, frames in seen.items():
+        assert frames == sorted(frames), topic
+    assert seen["/pipeline/frame"] == list(range(10))
+    assert seen["/test/combine"] == list(range(10))
+    assert seen["/snapshot/depthsum"] == [2, 5, 8]
