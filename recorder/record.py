@@ -282,10 +282,11 @@ class Recorder:
         return self._writes
 
     def wait_written(self) -> None:
-        """Wait until the last processed frame is written; re-raise its writing error."""
-        pending, self._pending = self._pending, None
-        if pending is not None:
-            pending.result()
+        """Wait until the last processed frame is written; re-raise its writing error (kept:
+        every later call raises it again, so ``_drain`` reports it even after a quiet wait)."""
+        if self._pending is not None:
+            self._pending.result()
+            self._pending = None
 
     def _stage_states(self) -> dict[str, dict[str, np.ndarray]]:
         """Every stateful stage's state now (the restore point of ``_rewind``).
@@ -487,6 +488,8 @@ class Recorder:
         finally:
             done.set()
             reader.join(timeout=10.0)
+            with suppress(Exception):  # statuses in frame order; an error is raised by _drain
+                self.wait_written()
             with cond:  # a frame still waiting when the recording stops was not processed
                 for ctx, _ in slot:
                     self._write_status(ctx, processed=False, reason="recording stopped")
