@@ -244,9 +244,15 @@ class Recorder:
         # Serialising, compressing and writing the frame (~8 ms a 7-Scenes frame) overlap the
         # next frame's stages in the writer thread; one frame at a time, in frame order, so
         # every channel's messages keep their order.
+        # only the recorded messages go to the writer thread (not e.g. the U-Net's 20 MB a
+        # frame of in-memory outputs, freed with the result)
+        recorded = self._recorded_topics
+        messages = [(t, m) for t, m in result.outputs().items() if t in recorded]
+        messages += list(result.timing_messages().items())
+        walls = [(name, run.wall_ms) for name, run in result.runs.items()]
         self.wait_written()
         self._pending = self._writer_thread().submit(
-            self._write_outputs, ctx, result, states, frame_t0
+            self._write_outputs, ctx, messages, walls, states, frame_t0
         )
         self._in_flight = None
         return result
@@ -254,25 +260,21 @@ class Recorder:
     def _write_outputs(
         self,
         ctx: FrameContext,
-        result: FrameResult,
+        messages: list[tuple[str, Any]],
+        walls: list[tuple[str, float]],
         states: dict[str, dict[str, np.ndarray]] | None,
         frame_t0: float,
     ) -> None:
-        """Write one processed frame's outputs, timings and snapshots, then its processed
-        status (in the writer thread; see ``_process``)."""
-        recorded = self._recorded_topics
-        snapshots = self.pipeline.snapshot_messages(ctx, states) if states is not None else {}
+        """Write one processed frame's recorded outputs and timings (``messages``) and its
+        snapshots, then its processed status (in the writer thread; see ``_process``)."""
+        if states is not None:
+            messages = messages + list(self.pipeline.snapshot_messages(ctx, states).items())
         with self._lock:
-            for topic, message in result.outputs().items():
-                if topic in recorded:
-                    self.writer.write(topic, ctx.index, ctx.stamp_ns, message)
-            for topic, message in result.timing_messages().items():
-                self.writer.write(topic, ctx.index, ctx.stamp_ns, message)
-            for topic, message in snapshots.items():
+            for topic, message in messages:
                 self.writer.write(topic, ctx.index, ctx.stamp_ns, message)
             self.writer.end_frame()
-            for name, run in result.runs.items():
-                self.summary.stage_ms.setdefault(name, []).append(run.wall_ms)
+            for name, wall_ms in walls:
+                self.summary.stage_ms.setdefault(name, []).append(wall_ms)
         self._write_status(ctx, processed=True)
         self.summary.frame_ms.append((time.perf_counter() - frame_t0) * 1e3)
 
