@@ -153,11 +153,12 @@ def test_recording_manifest_names_the_runtime(tmp_path: Path) -> None:
     from inseg_log.config import build_config, pipeline_config_model
     from inseg_log.recorder.record import Recorder
     from inseg_log.replayer.reader import Recording
+    from inseg_log.stages.surface import SurfaceStage
     from inseg_log.stages.unet import UNetStage
 
     from stages_for_tests import TinySource
 
-    table = (UNetStage,)
+    table = (SurfaceStage, UNetStage)  # the surface maps: the shipped network reads geometry
     for runtime, prefix in (("onnxruntime", "onnxruntime "), ("torch", "torch ")):
         config = build_config(
             overrides=[f"unet.runtime={runtime}", "unet.device=cpu"],
