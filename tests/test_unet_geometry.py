@@ -250,3 +250,30 @@ def test_unet_stage_feeds_the_surface_maps(tmp_path: Path) -> None:
     geo = frame_geometry(frame.depth, frame.intrinsics.matrix())
     probs, _ = network.predict(frame.color, False, geo)
     assert (TRAINED_CLASS_IDS[probs.argmax(0)] == got).mean() > 0.999
+
+
+def test_shipped_geometry_network_is_a_builtin_choice(tmp_path: Path) -> None:
+    """``unet.checkpoint=builtin-geometry`` names the shipped geometry network: <= 10 MB, the 9
+    trained classes, trained and validated on rooms outside the evaluation seeds, and it sees
+    geometry (a floor and a wall in front of the same grey give different classes)."""
+    from inseg_log.eval_seeds import RESERVED_EVAL_SEEDS
+    from inseg_log.stages.unet import BUILTIN_GEOMETRY_CHECKPOINT, UNetStageConfig, checkpoint_path
+
+    path = checkpoint_path(UNetStageConfig(checkpoint="builtin-geometry"))
+    assert path == BUILTIN_GEOMETRY_CHECKPOINT and path.stat().st_size <= 10 * 1024 * 1024
+    model, ckpt = load_checkpoint(path)
+    assert model.config.geometry == "normal_depth"
+    seeds = set(ckpt["data"]["train"]["synthetic_seeds"]) | set(
+        ckpt["data"]["val"]["synthetic_seeds"]
+    )
+    assert seeds and not seeds & set(RESERVED_EVAL_SEEDS)
+    net = SegmentationNetwork(model, torch.device("cpu"))
+    grey = np.full((240, 320, 3), 128, np.uint8)
+    k = np.array([[285.0, 0, 159.5], [0, 285.0, 119.5], [0, 0, 1]])
+    wall = frame_geometry(np.full((240, 320), 2.0, np.float32), k)
+    v = np.arange(240, dtype=np.float64)[:, None].repeat(320, 1)
+    floor_depth = np.where(v > 125, 1.2 * 285.0 / np.maximum(v - 119.5, 1e-3), 0).astype(np.float32)
+    floor = frame_geometry(np.where(floor_depth < 5, floor_depth, 0).astype(np.float32), k)
+    a = net.predict(grey, False, wall)[0][:, 150:230].argmax(0)
+    b = net.predict(grey, False, floor)[0][:, 150:230].argmax(0)
+    assert (a != b).mean() > 0.5

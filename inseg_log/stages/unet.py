@@ -33,12 +33,24 @@ PREDICTION = "/unet/prediction"
 FEATURES_DEBUG = "/unet/features"
 
 BUILTIN_CHECKPOINT = Path(__file__).resolve().parents[1] / "assets" / "unet_synthetic.pt"
+#: The shipped network with geometry inputs (RGB + camera-frame normal + depth): better on real
+#: images' trained classes, worse at keeping novel flat classes (pictures) apart; results.md.
+BUILTIN_GEOMETRY_CHECKPOINT = BUILTIN_CHECKPOINT.with_name("unet_synthetic_geometry.pt")
+BUILTIN_CHECKPOINTS = {
+    "builtin": BUILTIN_CHECKPOINT,
+    "builtin-geometry": BUILTIN_GEOMETRY_CHECKPOINT,
+}
 #: network output index -> class id of inseg_log.classes
 TRAINED_CLASS_IDS = np.array([CLASS_ID[c] for c in TRAINED_CLASSES], dtype=np.uint8)
 
 
 class UNetStageConfig(StrictModel):
-    checkpoint: str = Field("builtin", description="'builtin' (shipped, synthetic rooms) or a path")
+    checkpoint: str = Field(
+        "builtin",
+        description="'builtin' (shipped RGB network, synthetic rooms), 'builtin-geometry' (shipped "
+        "RGB + normal + depth network: better on real trained classes, worse on novel ones; see "
+        "docs/results.md) or a path",
+    )
     device: Literal["auto", "cpu", "cuda"] = Field(
         "auto", description="'auto' uses CUDA when available; the CPU otherwise"
     )
@@ -75,7 +87,7 @@ class NetworkOutput:
 
 
 def checkpoint_path(config: UNetStageConfig) -> Path:
-    path = BUILTIN_CHECKPOINT if config.checkpoint == "builtin" else Path(config.checkpoint)
+    path = BUILTIN_CHECKPOINTS.get(config.checkpoint) or Path(config.checkpoint)
     if not path.is_file():
         raise ConfigError(f"unet.checkpoint: no checkpoint at {path} (train one: inseg-log train)")
     return path
