@@ -196,8 +196,10 @@ class RecordingWriter:
     def _guard(self) -> Iterator[None]:
         """Turn an OSError of the file (disk full, I/O error) into one OutputError and mark the
         writer broken; refuse to write after a failure (the file's tail is unknown)."""
-        if self.broken is not None:
-            raise OutputError(f"cannot write {self._tmp}: an earlier write failed")
+        if self.broken is not None:  # name the first failure: with the writer thread, the
+            # first error can surface after another write has already hit this guard
+            reason = self.broken.strerror or self.broken
+            raise OutputError(f"cannot write {self._tmp}: an earlier write failed ({reason})")
         try:
             yield
         except OSError as exc:
