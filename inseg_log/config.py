@@ -286,6 +286,27 @@ def _changed_keys(a: Any, b: Any, prefix: str) -> list[str]:
     return [] if a == b or _same_file(a, b) else [prefix]
 
 
+def keep_recorded_paths(recorded: Mapping[str, Any], config: BaseModel) -> BaseModel:
+    """``config`` with every setting that names the same existing file as the ``recorded``
+    config's setting spelled as recorded (e.g. a relative checkpoint path kept when an override
+    gives it absolutely), so a replay's manifest does not pin this checkout's absolute paths."""
+    new = config.model_dump(mode="json")
+    changed = False
+
+    def walk(old: Mapping[str, Any], cur: dict[str, Any]) -> None:
+        nonlocal changed
+        for key, value in cur.items():
+            before = old.get(key)
+            if isinstance(value, dict) and isinstance(before, Mapping):
+                walk(before, value)
+            elif before is not None and before != value and _same_file(before, value):
+                cur[key] = before
+                changed = True
+
+    walk(recorded, new)
+    return type(config).model_validate(new) if changed else config
+
+
 def _same_file(a: Any, b: Any) -> bool:
     """Two path strings naming one existing file (e.g. a relative and an absolute checkpoint)."""
     if not (isinstance(a, str) and isinstance(b, str)):

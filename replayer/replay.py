@@ -28,7 +28,12 @@ from mcap.exceptions import McapError
 
 from inseg_log.arrays import unpack_array
 from inseg_log.camera import SOURCE_TOPICS
-from inseg_log.config import build_config, pipeline_config_model, refuse_unreplayed_changes
+from inseg_log.config import (
+    build_config,
+    keep_recorded_paths,
+    pipeline_config_model,
+    refuse_unreplayed_changes,
+)
 from inseg_log.errors import ConfigError, InputError, RecordingError
 from inseg_log.manifest import (
     MANIFEST_METADATA,
@@ -293,13 +298,15 @@ def replay_config(
     overrides: Sequence[str] = (),
     config_path: Path | None = None,
 ) -> Any:
-    """The recording's config, then the file at ``config_path``, then ``overrides``; validated."""
-    return build_config(
+    """The recording's config, then the file at ``config_path``, then ``overrides``; validated.
+    A setting that names the recorded file by another path keeps the recorded spelling."""
+    config = build_config(
         base=manifest.config,
         path=config_path,
         overrides=overrides,
         model=pipeline_config_model(stage_classes),
     )
+    return keep_recorded_paths(manifest.config, config)
 
 
 def _same_file(a: Path, b: Path) -> bool:

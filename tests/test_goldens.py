@@ -57,3 +57,21 @@ def test_update_golden_rewrites_payloads_with_current_code(tmp_path: Path) -> No
     }
     assert changed == {"/test/accum", "/snapshot/accum"}
     assert after.keys() == before.keys()
+
+
+@pytest.mark.skipif(not PIPELINE.is_file(), reason="tests/goldens/pipeline.mcap not recorded")
+def test_update_keeps_the_recorded_checkpoint_path(tmp_path: Path, monkeypatch) -> None:
+    """Updating with the absolute checkpoint override keeps the golden's repository-relative
+    path in its manifest (an absolute one would make a clone refuse the golden)."""
+    from inseg_log.replayer.reader import Recording
+
+    monkeypatch.chdir(GOLDENS.parents[1])  # the recorded path is relative to the repository
+    golden = tmp_path / "pipeline.mcap"
+    golden.write_bytes(PIPELINE.read_bytes())
+    with Recording.open(PIPELINE) as rec:
+        recorded = rec.manifest.config["unet"]["checkpoint"]
+    assert not Path(recorded).is_absolute()
+    update_golden(golden, STAGE_TABLE, overrides=PIPELINE_OVERRIDES)
+    with Recording.open(golden) as rec:
+        assert rec.manifest.config["unet"]["checkpoint"] == recorded
+    assert recording_payloads(golden) == recording_payloads(PIPELINE)
