@@ -221,10 +221,9 @@ def window_normals(
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _store_unit_facing_camera(out, ok, v, y, x, n) -> None:
-    """Write the unit vector of ``n`` (3,) at (y, x), flipped to face the camera (n . v < 0);
-    a vanishing sum marks the pixel invalid instead."""
-    n0, n1, n2 = n[0], n[1], n[2]
+def _store_unit_facing_camera(out, ok, v, y, x, n0, n1, n2) -> None:
+    """Write the unit vector of (n0, n1, n2) at (y, x), flipped to face the camera (n . v < 0);
+    a vanishing sum marks the pixel invalid instead (scalars: no array view per pixel)."""
     norm = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
     if norm <= 1e-6:
         ok[y, x] = False
@@ -279,16 +278,9 @@ def _most_coherent_unit_normals(
                     best, by, bx = coherence[yb, xa], yb, xa
                 if xb < w and coherence[yb, xb] > best:
                     best, by, bx = coherence[yb, xb], yb, xb
-            n0, n1, n2 = summed[by, bx, 0], summed[by, bx, 1], summed[by, bx, 2]
-            norm = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-            if norm <= 1e-6:
-                ok[y, x] = False
-                continue
-            if n0 * v[y, x, 0] + n1 * v[y, x, 1] + n2 * v[y, x, 2] > 0:
-                norm = -norm
-            out[y, x, 0] = n0 / norm
-            out[y, x, 1] = n1 / norm
-            out[y, x, 2] = n2 / norm
+            _store_unit_facing_camera(
+                out, ok, v, y, x, summed[by, bx, 0], summed[by, bx, 1], summed[by, bx, 2]
+            )
     return out
 
 
@@ -345,7 +337,9 @@ def _renormalise(summed: np.ndarray, ok: np.ndarray, v: np.ndarray) -> np.ndarra
         for x in range(w):
             if not ok[y, x]:
                 continue
-            _store_unit_facing_camera(out, ok, v, y, x, summed[y, x])
+            _store_unit_facing_camera(
+                out, ok, v, y, x, summed[y, x, 0], summed[y, x, 1], summed[y, x, 2]
+            )
     return out
 
 
