@@ -53,7 +53,7 @@ from inseg_log.training.augment import (
     randomize_rgbd,
 )
 from inseg_log.training.dataset import class_ids_to_targets, sequence_seed
-from inseg_log.training.geometry import frame_geometry
+from inseg_log.training.geometry import frame_geometry, read_depth_file
 from inseg_log.training.train import (
     confusion_matrix,
     inverse_sqrt_weights,
@@ -78,13 +78,6 @@ def read_frame(color_path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     cls = cv2.imread(str(color_path).replace(".color.", ".class."), cv2.IMREAD_UNCHANGED)
     inst = cv2.imread(str(color_path).replace(".color.", ".instance."), cv2.IMREAD_UNCHANGED)
     return np.ascontiguousarray(color), class_ids_to_targets(cls), inst
-
-
-def read_depth(color_path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(H, W) float32 depth in metres (0 = missing) and the (3, 3) camera matrix of a frame."""
-    raw = cv2.imread(str(color_path).replace(".color.", ".depth."), cv2.IMREAD_UNCHANGED)
-    k = np.loadtxt(color_path.parent / "camera-intrinsics.txt")
-    return raw.astype(np.float32) * np.float32(1e-3), k
 
 
 def network_item(color: np.ndarray, geometry: np.ndarray | None) -> np.ndarray:
@@ -114,7 +107,7 @@ def validation_sets(
         rng = np.random.default_rng([999, i])
         geo = geo_dr = None
         if geometry:
-            depth, k = read_depth(path)
+            depth, k = read_depth_file(path, *color.shape[1::-1])
             geo = frame_geometry(depth, k)
             geo_dr = frame_geometry(randomize_depth(depth, np.random.default_rng([998, i])), k)
         clean.append((network_item(color, geo), targets))
@@ -295,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
             rng = np.random.default_rng([args.seed, step, k])
             geo = None
             if use_geometry:
-                depth, kmat = read_depth(train_frames[index])
+                depth, kmat = read_depth_file(train_frames[index], *color.shape[1::-1])
                 if rng.random() < args.p_depth_noise:
                     depth = randomize_depth(depth, rng)
                 geo = frame_geometry(depth, kmat)
