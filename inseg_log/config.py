@@ -76,6 +76,14 @@ class RecorderConfig(StrictModel):
         le=256,
         description="OpenCV / BLAS / torch thread pools (fixed for repeatable runs)",
     )
+    frames_in_flight: int = Field(
+        2,
+        ge=1,
+        le=8,
+        description="frames processed at once: a stage starts the next frame once it has "
+        "finished this one and its inputs are ready (1 = one frame at a time; outputs are "
+        "the same)",
+    )
 
 
 class _PipelineConfigBase(StrictModel):

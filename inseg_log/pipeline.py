@@ -2,15 +2,25 @@
 
 Stages whose inputs are ready run concurrently (in threads) when the config allows it; each stage
 sees only its declared inputs and its own state, so the outputs do not depend on the schedule.
+
+Frames overlap too (``Pipeline.submit``): a stage may run on frame i+1 as soon as its inputs of
+frame i+1 are ready and it has finished frame i, so SLAM, SLIC and the U-Net of the next frame
+run while the label map, GOOD, the feature update and the clustering finish this one. Every stage
+still sees its frames one at a time and in order, so its state and outputs are those of the
+frame-by-frame run.
 """
 
 from __future__ import annotations
 
+import threading
 import time
-from collections.abc import Collection, Mapping, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from collections.abc import Collection, Iterable, Iterator, Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
+
+import numpy as np
 
 from inseg_log.arrays import header, pack_array
 from inseg_log.camera import SOURCE_TOPICS
@@ -62,6 +72,38 @@ class FrameResult:
             )
             for name, run in self.runs.items()
         }
+
+
+@dataclass
+class FrameJob:
+    """One frame in flight through the pipeline (``Pipeline.submit``; ``Pipeline.result``).
+
+    Attributes:
+        frame: the frame.
+        available: the frame's external inputs and the outputs of its finished stages.
+        capture_states: take every stateful stage's state right after its step on this frame.
+        finished: stage name -> its run, for the stages done.
+        started: stages submitted to a worker (or done).
+        states: stage name -> its state after this frame (``capture_states`` only).
+        failure: the first error of a stage on this frame.
+    """
+
+    frame: FrameContext
+    available: dict[str, Any]
+    capture_states: bool = False
+    finished: dict[str, StageRun] = field(default_factory=dict)
+    started: set[str] = field(default_factory=set)
+    states: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    failure: BaseException | None = None
+
+
+def stage_state(stage: Stage) -> dict[str, np.ndarray]:
+    """``stage``'s state now, as arrays the stage will not modify (views into live state are
+    copied; the shipped stages already return copies, as replay snapshots need)."""
+    return {
+        k: v if isinstance(v, np.ndarray) and v.base is None else np.array(v, copy=True)
+        for k, v in stage.snapshot().items()
+    }
 
 
 def producers(stage_classes: Sequence[type[Stage]]) -> dict[str, type[Stage]]:
@@ -126,6 +168,9 @@ class Pipeline:
             }
         workers = config.recorder.workers if config.recorder.concurrent else 1
         self._executor = ThreadPoolExecutor(max_workers=workers) if workers > 1 else None
+        self._cond = threading.Condition()  # guards the frames in flight (re-entrant lock)
+        self._jobs: list[FrameJob] = []  # in flight, oldest first
+        self._running = 0  # stage runs handed to the workers and not done
 
     @staticmethod
     def _all_inputs(stage: Stage | type[Stage]) -> tuple[str, ...]:
@@ -155,53 +200,158 @@ class Pipeline:
     # -- running ---------------------------------------------------------------------------
     def process(self, frame: FrameContext, inputs: Mapping[str, Any]) -> FrameResult:
         """Run every included stage on one frame; ``inputs`` holds the external inputs."""
+        if self._jobs:
+            raise RuntimeError("process() while frames are in flight; use result()")
+        return self.result(self.submit(frame, inputs))
+
+    def submit(
+        self, frame: FrameContext, inputs: Mapping[str, Any], capture_states: bool = False
+    ) -> FrameJob:
+        """Start ``frame`` behind the frames in flight; ``result`` returns it (in order).
+
+        With ``capture_states`` every stateful stage's state is taken right after its step on
+        this frame, before it starts the next one (``FrameJob.states``: a snapshot or restore
+        point of exactly this frame while later frames are already running). A frame submitted
+        behind a failed one never starts (``result`` of the failed one discards it).
+        """
         available: dict[str, Any] = dict(inputs)
         missing = [t for t in self.external_inputs() if t not in available]
         if missing:
             raise RecordingError(
                 f"frame {frame.index}: missing input channels {', '.join(missing)}"
             )
-        result = FrameResult(frame)
-        if self._executor is None:
-            for stage in self.stages:
-                run = self._run_stage(stage, frame, available)
-                available.update(run.outputs)
-                result.runs[stage.name] = run
-            return result
+        job = FrameJob(frame, available, capture_states)
+        with self._cond:
+            self._jobs.append(job)
+            if self._executor is None:
+                self._run_sequentially(job)
+            else:
+                self._schedule()
+        return job
 
-        pending = list(self.stages)
-        running: dict[Future[StageRun], Stage] = {}
-        finished: dict[str, StageRun] = {}
-        try:
-            while pending or running:
-                for stage in list(pending):
-                    if self._deps[stage.name] <= finished.keys():
-                        pending.remove(stage)
-                        running[
-                            self._executor.submit(self._run_stage, stage, frame, dict(available))
-                        ] = stage
-                if not running:  # cannot happen for a table in topological order
-                    raise RuntimeError(f"stages {[s.name for s in pending]} wait on each other")
-                done, _ = wait(running, return_when=FIRST_COMPLETED)
-                for future in done:
-                    stage = running.pop(future)
-                    run = future.result()
-                    finished[stage.name] = run
-                    available.update(run.outputs)
-        except BaseException:
-            wait(running)  # no stage keeps changing its state after the frame has failed
-            raise
+    def in_flight(self) -> list[FrameContext]:
+        """The frames submitted and not yet returned by ``result``, oldest first."""
+        with self._cond:
+            return [job.frame for job in self._jobs]
+
+    def result(self, job: FrameJob) -> FrameResult:
+        """Wait for ``job`` (the oldest frame in flight) and return its outputs.
+
+        When a stage failed on it, wait until no stage runs any more, discard it and every frame
+        submitted after it (their stages saw state this frame changed: the caller resubmits
+        them, after putting the stages back), and raise the stage's error.
+        """
+        with self._cond:
+            if not self._jobs or self._jobs[0] is not job:
+                raise RuntimeError("result() must be asked for the oldest frame in flight")
+            while not self._done(job):
+                self._cond.wait()
+            if job.failure is None:
+                self._jobs.pop(0)
+                result = FrameResult(job.frame)
+                for stage in self.stages:
+                    result.runs[stage.name] = job.finished[stage.name]
+                return result
+            self._jobs.clear()
+        raise job.failure
+
+    def abandon(self) -> list[FrameContext]:
+        """Stop starting stages, wait for the running ones and discard every frame in flight;
+        returns their frames (an interrupted or failed recording marks them skipped)."""
+        with self._cond:
+            stop = RuntimeError("abandoned")
+            for job in self._jobs:
+                job.failure = job.failure or stop
+            while self._running:
+                self._cond.wait()
+            frames = [job.frame for job in self._jobs]
+            self._jobs.clear()
+        return frames
+
+    def stream(
+        self, frames: Iterable[tuple[FrameContext, Mapping[str, Any]]], depth: int | None = None
+    ) -> Iterator[FrameResult]:
+        """Results of ``frames`` in order, ``depth`` frames in flight (default: the config's
+        ``recorder.frames_in_flight``); a stage's error is raised at its frame."""
+        depth = max(1, depth or self.config.recorder.frames_in_flight)
+        window: list[FrameJob] = []
+        for frame, inputs in frames:
+            window.append(self.submit(frame, inputs))
+            if len(window) >= depth:
+                yield self.result(window.pop(0))
+        while window:
+            yield self.result(window.pop(0))
+
+    def _done(self, job: FrameJob) -> bool:
+        if job.failure is not None:
+            return self._running == 0
+        return len(job.finished) == len(self.stages)
+
+    def _run_sequentially(self, job: FrameJob) -> None:
+        """One worker: run ``job``'s stages now, in table order (under ``_cond``)."""
+        if any(j.failure is not None for j in self._jobs):
+            return  # behind a failed frame: never started
         for stage in self.stages:
-            result.runs[stage.name] = finished[stage.name]
-        return result
+            try:
+                run = self._run_stage(stage, job.frame, self._view(stage, job.available))
+                if job.capture_states and stage.stateful:
+                    job.states[stage.name] = stage_state(stage)
+            except BaseException as exc:
+                job.failure = exc
+                return
+            job.finished[stage.name] = run
+            job.available.update(run.outputs)
 
-    def _run_stage(
-        self, stage: Stage, frame: FrameContext, available: Mapping[str, Any]
-    ) -> StageRun:
+    def _schedule(self) -> None:
+        """Hand every stage run that is ready to the workers (under ``_cond``).
+
+        Ready: its inputs of that frame are done, it has finished every earlier frame in
+        flight, and no frame up to this one has failed.
+        """
+        assert self._executor is not None
+        for index, job in enumerate(self._jobs):
+            if job.failure is not None:
+                return
+            earlier = self._jobs[:index]
+            for stage in self.stages:
+                name = stage.name
+                if name in job.started or not self._deps[name] <= job.finished.keys():
+                    continue
+                if any(name not in prior.finished for prior in earlier):
+                    continue
+                job.started.add(name)
+                self._running += 1
+                view = self._view(stage, job.available)
+                future = self._executor.submit(self._run_job_stage, job, stage, view)
+                future.add_done_callback(partial(self._on_done, job, stage))
+
+    def _run_job_stage(self, job: FrameJob, stage: Stage, view: dict[str, Any]) -> StageRun:
+        run = self._run_stage(stage, job.frame, view)
+        if job.capture_states and stage.stateful:  # before this stage can start the next frame
+            job.states[stage.name] = stage_state(stage)
+        return run
+
+    def _on_done(self, job: FrameJob, stage: Stage, future: Future[StageRun]) -> None:
+        with self._cond:
+            self._running -= 1
+            error = future.exception()
+            if error is not None:
+                job.failure = job.failure or error
+            else:
+                run = future.result()
+                job.finished[stage.name] = run
+                job.available.update(run.outputs)
+            self._schedule()
+            self._cond.notify_all()
+
+    def _view(self, stage: Stage, available: Mapping[str, Any]) -> dict[str, Any]:
         view = {t: available[t] for t in stage.inputs}
         for topic in getattr(stage, "optional_inputs", ()):
             if topic in available:
                 view[topic] = available[topic]
+        return view
+
+    def _run_stage(self, stage: Stage, frame: FrameContext, view: Mapping[str, Any]) -> StageRun:
         wall0, cpu0 = time.perf_counter(), time.thread_time()
         try:
             outputs = stage.step(frame, view)
@@ -232,6 +382,8 @@ class Pipeline:
         return messages
 
     def close(self) -> None:
+        if self._jobs:
+            self.abandon()
         try:
             for stage in self.stages:
                 stage.close()

@@ -1,10 +1,11 @@
 """Recording: source -> pipeline -> MCAP.
 
-Offline sources are processed frame by frame. Live sources (cameras, or a dataset played at its
-native rate with ``paced``) are read by their own thread: every raw frame is written as it
-arrives, whatever the pipeline's speed; the pipeline takes the newest frame when it is free and
-every frame it skipped is recorded as skipped on ``/pipeline/frame``, so a replay processes
-exactly the same frames.
+Offline sources are processed in frame order, ``recorder.frames_in_flight`` frames at once (a
+stage starts frame i+1 when it has finished frame i, see ``inseg_log.pipeline``). Live sources
+(cameras, or a dataset played at its native rate with ``paced``) are read by their own thread:
+every raw frame is written as it arrives, whatever the pipeline's speed; the pipeline takes the
+newest frame when it is free and every frame it skipped is recorded as skipped on
+``/pipeline/frame``, so a replay processes exactly the same frames.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import gc
 import signal
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import suppress
@@ -37,7 +39,14 @@ from inseg_log.manifest import (
     host_info,
     package_versions,
 )
-from inseg_log.pipeline import PIPELINE_FRAME, FrameResult, Pipeline, pipeline_channels
+from inseg_log.pipeline import (
+    PIPELINE_FRAME,
+    FrameJob,
+    FrameResult,
+    Pipeline,
+    pipeline_channels,
+    stage_state,
+)
 from inseg_log.recorder.writer import RecordingWriter
 from inseg_log.schemas.inseg.v1.pipeline_pb2 import FrameStatus
 from inseg_log.stage import FrameContext, RunContext, Stage
@@ -172,7 +181,12 @@ class Recorder:
         self._restore_point: dict[str, dict[str, np.ndarray]] | None = None
         self._since_restore: list[tuple[FrameContext, dict[str, Any]]] = []
         self._recorded_topics = {c.topic for c in self.pipeline.recorded_channels()}
-        self._in_flight: FrameContext | None = None
+        #: Frames submitted to the pipeline and not yet written, oldest first: context,
+        #: inputs (kept for a resubmission after a rewind) and the pipeline's job.
+        self._queue: deque[tuple[FrameContext, dict[str, Any], FrameJob]] = deque()
+        self._since_capture = 0  # frames submitted since the last planned state capture
+        self._submitted_at: dict[int, float] = {}  # frame index -> perf_counter at submission
+        self._last_done: float | None = None  # perf_counter when the last frame was done
         self._writes: ThreadPoolExecutor | None = None  # the writer thread, see _process
         self._pending: Future[None] | None = None  # the last processed frame being written
         self._closed = False
@@ -210,39 +224,70 @@ class Recorder:
             else:
                 self.summary.skipped += 1
 
-    def _process(self, ctx: FrameContext, inputs: dict[str, Any]) -> FrameResult | None:
-        """Run the pipeline on one frame and write its outputs, then its processed status (a
-        frame interrupted half-way is recorded as skipped instead, see ``run_all``).
+    def _submit(self, ctx: FrameContext, inputs: dict[str, Any]) -> None:
+        """Start ``ctx`` in the pipeline behind the frames in flight.
+
+        Whether its stage states are taken (a snapshot frame, or a restore point every
+        ``RESTORE_INTERVAL`` frames) is decided now, counting the frames in flight as processed:
+        a later frame may already be running when this one ends. If one of them is skipped
+        after all, the frames behind it are submitted again and decided again.
+        """
+        if self._restore_point is None:  # the first frame: nothing in flight
+            self._restore_point, self._since_restore = self._stage_states(), []
+        self._since_capture += 1
+        interval = self.config.recorder.snapshot_interval
+        processed = self._processed_count + len(self._queue) + 1
+        capture = bool(interval and processed % interval == 0)
+        if capture or self._since_capture >= RESTORE_INTERVAL:
+            capture, self._since_capture = True, 0
+        self._submitted_at.setdefault(ctx.index, time.perf_counter())
+        self._queue.append((ctx, inputs, self.pipeline.submit(ctx, inputs, capture)))
+
+    def _complete_oldest(self) -> tuple[FrameContext, dict[str, Any], FrameResult | None]:
+        """Wait for the oldest frame in flight and write its outputs, then its processed status
+        (in the writer thread; a frame interrupted half-way is recorded as skipped instead, see
+        ``run_all``). Returns its context, inputs and result.
 
         A frame a stage cannot process (``FrameSkipped``: no valid depth, no segments) is
         recorded as skipped with the stage's reason, and every stateful stage is put back to
         its state before the frame, as if the frame had never been offered (a replay, which
-        processes only processed frames, then reproduces the run). Returns None for it.
+        processes only processed frames, then reproduces the run); the frames behind it are
+        run again. Its result is None.
         """
-        self._in_flight = ctx
-        frame_t0 = time.perf_counter()
-        if self._restore_point is None:
-            self._restore_point, self._since_restore = self._stage_states(), []
+        ctx, inputs, job = self._queue[0]
         try:
-            result = self.pipeline.process(ctx, inputs)
+            result = self.pipeline.result(job)
         except FrameSkipped as exc:
+            later = [(c, i) for c, i, _ in list(self._queue)[1:]]  # discarded by the pipeline
+            self._queue.clear()
             self._rewind()
-            self._in_flight = None
             self.wait_written()  # the status channel keeps frame order
             self._write_status(ctx, processed=False, reason=f"stage {exc}"[:500])
             self.summary.failed_frames.append((ctx.index, str(exc)))
-            return None
+            self._submitted_at.pop(ctx.index, None)
+            self._since_capture = len(self._since_restore)
+            for c, i in later:
+                self._submit(c, i)
+            return ctx, inputs, None
+        self._queue.popleft()
+        # A frame's time: since the previous frame was done, or since its own start when that
+        # was later (frames overlap: this is the time per frame of the run, not its latency).
+        done = time.perf_counter()
+        started = self._submitted_at.pop(ctx.index)
+        frame_ms = (done - max(started, self._last_done or started)) * 1e3
+        self._last_done = done
         self._processed_count += 1
         self._since_restore.append((ctx, inputs))
         interval = self.config.recorder.snapshot_interval
         states = None
-        if interval and self._processed_count % interval == 0:
-            states = self._stage_states()
-            self._restore_point, self._since_restore = states, []
-        elif len(self._since_restore) >= RESTORE_INTERVAL:
-            self._restore_point, self._since_restore = self._stage_states(), []
+        if job.states:
+            self._restore_point, self._since_restore = job.states, []
+            if interval and self._processed_count % interval == 0:
+                states = job.states
+        elif interval and self._processed_count % interval == 0:
+            raise RuntimeError(f"frame {ctx.index}: a snapshot is due, its states were not taken")
         # Serialising, compressing and writing the frame (~8 ms a 7-Scenes frame) overlap the
-        # next frame's stages in the writer thread; one frame at a time, in frame order, so
+        # next frames' stages in the writer thread; one frame at a time, in frame order, so
         # every channel's messages keep their order.
         # only the recorded messages go to the writer thread (not e.g. the U-Net's 20 MB a
         # frame of in-memory outputs, freed with the result)
@@ -252,10 +297,19 @@ class Recorder:
         walls = [(name, run.wall_ms) for name, run in result.runs.items()]
         self.wait_written()
         self._pending = self._writer_thread().submit(
-            self._write_outputs, ctx, messages, walls, states, frame_t0
+            self._write_outputs, ctx, messages, walls, states, frame_ms
         )
-        self._in_flight = None
-        return result
+        return ctx, inputs, result
+
+    def _mark_unfinished(self, reason: str) -> None:
+        """Record every frame still in flight as skipped with ``reason`` (after the pipeline
+        has stopped running them)."""
+        with suppress(Exception):
+            self.pipeline.abandon()
+        for ctx, _, _ in self._queue:
+            self._write_status(ctx, processed=False, reason=reason)
+        self._queue.clear()
+        self._submitted_at.clear()
 
     def _write_outputs(
         self,
@@ -263,7 +317,7 @@ class Recorder:
         messages: list[tuple[str, Any]],
         walls: list[tuple[str, float]],
         states: dict[str, dict[str, np.ndarray]] | None,
-        frame_t0: float,
+        frame_ms: float,
     ) -> None:
         """Write one processed frame's recorded outputs and timings (``messages``) and its
         snapshots, then its processed status (in the writer thread; see ``_process``)."""
@@ -276,7 +330,7 @@ class Recorder:
             for name, wall_ms in walls:
                 self.summary.stage_ms.setdefault(name, []).append(wall_ms)
         self._write_status(ctx, processed=True)
-        self.summary.frame_ms.append((time.perf_counter() - frame_t0) * 1e3)
+        self.summary.frame_ms.append(frame_ms)
 
     def _writer_thread(self) -> ThreadPoolExecutor:
         if self._writes is None:
@@ -291,20 +345,11 @@ class Recorder:
             self._pending = None
 
     def _stage_states(self) -> dict[str, dict[str, np.ndarray]]:
-        """Every stateful stage's state now (the restore point of ``_rewind``).
-
-        ``Stage.snapshot`` returns arrays the stage does not modify afterwards (the shipped
-        stages copy their state, as replay snapshots need); views into live state are copied
-        here. Taken once per ``RESTORE_INTERVAL`` frames at most (a SLAM + label-map snapshot
-        of a grown map costs several ms; one per frame was ~7 ms of the recorder's CPU).
+        """Every stateful stage's state now (the first restore point of ``_rewind``; later ones
+        are taken by the pipeline as the frames run, see ``_submit``). A SLAM + label-map
+        snapshot of a grown map costs several ms: one per frame was ~7 ms of the recorder's CPU.
         """
-        return {
-            stage.name: {
-                k: v if isinstance(v, np.ndarray) and v.base is None else np.array(v, copy=True)
-                for k, v in stage.snapshot().items()
-            }
-            for stage in self.pipeline.stateful_stages()
-        }
+        return {stage.name: stage_state(stage) for stage in self.pipeline.stateful_stages()}
 
     def _rewind(self) -> None:
         """Put every stateful stage back to its state before the frame that just failed: restore
@@ -366,8 +411,8 @@ class Recorder:
         if failure is not None:
             self._fail(failure, t0)
         self.summary.interrupted = self._stop.is_set()
-        if self._in_flight is not None:  # interrupted inside the pipeline: outputs incomplete
-            self._write_status(self._in_flight, processed=False, reason="interrupted")
+        if self._queue:  # interrupted inside the pipeline: outputs incomplete
+            self._mark_unfinished("interrupted")
         try:
             self.pipeline.close()
         except Exception as exc:
@@ -412,10 +457,9 @@ class Recorder:
         reason = _one_line(failure)
         code = failure.exit_code if isinstance(failure, InsegError) else 1
         self.summary.failed = reason
-        if self._in_flight is not None and self.writer.broken is None:
+        if self._queue and self.writer.broken is None:
             with suppress(Exception):
-                self._write_status(self._in_flight, processed=False, reason=f"failed: {reason}")
-            self._in_flight = None
+                self._mark_unfinished(f"failed: {reason}")
         with suppress(Exception):  # a second error while cleaning up must not hide the first
             self.pipeline.close()
         kept = self.summary.frames
@@ -441,13 +485,21 @@ class Recorder:
         ) from failure
 
     def _run_offline(self) -> None:
+        depth = self.config.recorder.frames_in_flight
         for frame in _prefetched(self.source, depth=2):
             if self._stop.is_set():
                 break
-            ctx, inputs = self._write_raw(frame)
-            result = self._process(ctx, inputs)
-            if self.on_frame is not None and result is not None:
-                self.on_frame(ctx, inputs, result)
+            self._submit(*self._write_raw(frame))
+            while len(self._queue) >= depth:
+                self._deliver(*self._complete_oldest())
+        while self._queue:  # the source ended or a stop was asked: finish the frames running
+            self._deliver(*self._complete_oldest())
+
+    def _deliver(
+        self, ctx: FrameContext, inputs: dict[str, Any], result: FrameResult | None
+    ) -> None:
+        if self.on_frame is not None and result is not None:
+            self.on_frame(ctx, inputs, result)
 
     def _run_live(self) -> None:
         slot: list[tuple[FrameContext, dict[str, Any]]] = []
@@ -476,17 +528,24 @@ class Recorder:
 
         reader = threading.Thread(target=read, name="inseg-source", daemon=True)
         reader.start()
+        depth = self.config.recorder.frames_in_flight
         try:
             while not self._stop.is_set():
                 with cond:
-                    while not slot and not done.is_set() and not self._stop.is_set():
+                    # wait for a new frame, unless frames in flight can be finished meanwhile
+                    while not slot and not self._queue and not done.is_set():
+                        if self._stop.is_set():
+                            break
                         cond.wait(timeout=0.1)
-                    if not slot or self._stop.is_set():
-                        break
-                    ctx, inputs = slot.pop()
-                result = self._process(ctx, inputs)
-                if self.on_frame is not None and result is not None:
-                    self.on_frame(ctx, inputs, result)
+                    newest = slot.pop() if slot and not self._stop.is_set() else None
+                if newest is not None:
+                    self._submit(*newest)
+                elif not self._queue:
+                    break  # the source ended (or a stop was asked) and nothing is in flight
+                if newest is None or len(self._queue) >= depth:
+                    self._deliver(*self._complete_oldest())
+            while self._queue:  # a stop was asked: finish the frames running
+                self._deliver(*self._complete_oldest())
         finally:
             done.set()
             reader.join(timeout=10.0)

@@ -3,6 +3,8 @@ snapshots that restore bit for bit."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -99,3 +101,70 @@ def test_timing_messages_cover_every_stage() -> None:
     timing = result.timing_messages()
     assert sorted(timing) == ["/timing/colormean", "/timing/combine", "/timing/depthsum"]
     assert all(m.wall_ms >= 0 and np.isfinite(m.cpu_ms) for m in timing.values())
+
+
+def test_frames_in_flight_overlap_and_give_the_frame_by_frame_outputs(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """With 3 frames in flight the stateless stage runs ahead onto later frames (it starts
+    frame i+1 before the last stage of frame i has ended), and every output is the one of the
+    frame-by-frame run."""
+    spans: list[tuple[str, int, float, float]] = []
+    original = Pipeline._run_stage
+
+    def timed(self, stage, frame, view):
+        t0 = time.perf_counter()
+        run = original(self, stage, frame, view)
+        spans.append((stage.name, frame.index, t0, time.perf_counter()))
+        return run
+
+    frames = list(TinySource(8))
+
+    def outputs(*overrides: str) -> list[dict[str, bytes]]:
+        config = make_config(("recorder.workers=3", "depthsum.delay_s=0.01", *overrides))
+        with Pipeline(TEST_TABLE, config) as pipeline:
+            items = (
+                (FrameContext(f.index, f.timestamp_ns), frame_messages(f, "16UC1")) for f in frames
+            )
+            return [
+                {t: m.SerializeToString() for t, m in r.outputs().items()}
+                for r in pipeline.stream(items)
+            ]
+
+    one = outputs("recorder.frames_in_flight=1")
+    monkeypatch.setattr(Pipeline, "_run_stage", timed)
+    three = outputs("recorder.frames_in_flight=3")
+    assert one == three and len(three) == len(frames)
+    start = {(s, i): t0 for s, i, t0, _ in spans}
+    end = {(s, i): t1 for s, i, _, t1 in spans}
+    ahead = [i for i in range(len(frames) - 1) if start["colormean", i + 1] < end["combine", i]]
+    assert ahead, "no frame started before the previous one ended"
+    # each stage still sees its frames one at a time, in order
+    for name in ("colormean", "depthsum", "combine"):
+        for i in range(len(frames) - 1):
+            assert end[name, i] <= start[name, i + 1]
+
+
+def test_a_failed_frame_discards_the_frames_behind_it() -> None:
+    from test_faults import Picky
+
+    from inseg_log.config import build_config, pipeline_config_model
+    from inseg_log.errors import FrameSkipped
+
+    table = (ColorMean, DepthSum, Picky, Combine)
+    config = build_config(
+        overrides=("picky.empty_on=[1]", "recorder.frames_in_flight=3"),
+        model=pipeline_config_model(table),
+    )
+    frames = list(TinySource(3))
+    with Pipeline(table, config) as pipeline:
+        jobs = [
+            pipeline.submit(FrameContext(f.index, f.timestamp_ns), frame_messages(f, "16UC1"))
+            for f in frames
+        ]
+        assert pipeline.result(jobs[0]).frame.index == 0
+        with pytest.raises(FrameSkipped, match="picky"):
+            pipeline.result(jobs[1])
+        assert pipeline.in_flight() == []  # frame 2 ran on state frame 1 changed: discarded
+        with pytest.raises(RuntimeError, match="oldest frame in flight"):
+            pipeline.result(jobs[2])

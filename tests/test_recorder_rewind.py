@@ -61,9 +61,7 @@ def test_skipped_frames_leave_the_state_of_the_processed_ones(
 
     monkeypatch.setattr(DepthSum, "snapshot", counted)
     path = tmp_path / "run.mcap"
-    config = _config(
-        f"picky.empty_on={sorted(skipped)}", f"recorder.snapshot_interval={interval}"
-    )
+    config = _config(f"picky.empty_on={sorted(skipped)}", f"recorder.snapshot_interval={interval}")
     summary = Recorder(TinySource(16), config, path, stage_classes=TABLE).run_all()
     assert (summary.processed, summary.skipped) == (16 - len(skipped), len(skipped))
     with Recording.open(path) as rec:
@@ -77,3 +75,34 @@ def test_skipped_frames_leave_the_state_of_the_processed_ones(
         assert got[f] == pytest.approx(value, rel=1e-12)
     # far fewer snapshots than one per frame
     assert calls["snapshot"] <= 1 + 16 // (interval or restore_every) + 16 // restore_every
+
+
+@pytest.mark.parametrize("in_flight", [2, 3])
+def test_frames_in_flight_record_the_frame_by_frame_payloads(
+    tmp_path: Path, in_flight: int
+) -> None:
+    """Frames overlapping in the pipeline, skipped frames among them (the frames behind a
+    skipped one ran on state it changed) and snapshots taken while later frames run: every
+    message but the timings is byte for byte the one-frame-at-a-time recording's."""
+
+    def payloads(path: Path, *overrides: str) -> dict[str, list[tuple[int, bytes]]]:
+        config = _config(
+            "picky.empty_on=[3, 4, 9]",
+            "recorder.snapshot_interval=2",
+            "depthsum.delay_s=0.003",
+            *overrides,
+        )
+        summary = Recorder(TinySource(12), config, path, stage_classes=TABLE).run_all()
+        assert (summary.processed, summary.skipped) == (9, 3)
+        out: dict[str, list[tuple[int, bytes]]] = {}
+        with Recording.open(path) as rec:
+            for m in rec.messages():
+                if not m.topic.startswith("/timing/"):
+                    out.setdefault(m.topic, []).append((m.frame, m.message.SerializeToString()))
+        return out
+
+    one = payloads(tmp_path / "one.mcap", "recorder.frames_in_flight=1")
+    many = payloads(tmp_path / "many.mcap", f"recorder.frames_in_flight={in_flight}")
+    assert one.keys() == many.keys() and "/snapshot/depthsum" in many
+    for topic in one:
+        assert sorted(one[topic]) == sorted(many[topic]), topic
