@@ -130,7 +130,7 @@ def test_bench_json_has_every_key_with_sane_values(
     assert mem["peak_rss_mb"] >= mem["rss_mb_last"] and mem["frames_in_memory_mb"] > 0
     assert set(js["replay"]) == {"cluster", "features"}
     assert js["replay"]["cluster"]["stages_run"] == ["cluster"]
-    assert "unet" in js["replay"]["features"]["stages_run"]  # /unet/outputs is never recorded
+    assert js["replay"]["features"]["stages_run"] == ["features", "cluster"]  # no U-Net: /pool
     assert js["replay"]["cluster"]["chunks_copied"] > 0
     assert js["replay"]["cluster"]["chunks_unpacked"] == 0
     assert js["replay"]["cluster"]["ms_per_frame"] == js["replay_cluster_ms_per_frame"]

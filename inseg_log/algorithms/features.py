@@ -193,6 +193,86 @@ def frame_feature_stats(
     )
 
 
+@dataclass(frozen=True)
+class FramePool:
+    """One frame's per-pixel network outputs pooled per label of the rendered image R.
+
+    ``labels`` (K,) int64 ascending, label 0 excluded; ``pixel_count`` (K,) int64;
+    ``cnn_sum`` (K, S) float64 sums of the deep features; ``entropy_sum`` (K,) float64 sums of
+    the pixel entropy (nats); ``prob_sum`` (K, N) float64 sums of the softmax. The sums are the
+    ones :func:`frame_feature_stats` takes (same order of summation, so bit for bit the same).
+    """
+
+    labels: np.ndarray
+    pixel_count: np.ndarray
+    cnn_sum: np.ndarray
+    entropy_sum: np.ndarray
+    prob_sum: np.ndarray
+
+    def stats(
+        self, sums: np.ndarray, geo: np.ndarray | None = None, valid: np.ndarray | None = None
+    ) -> FrameFeatureStats:
+        """The :class:`FrameFeatureStats` of ``sums`` ((K, C), e.g. ``cnn_sum`` or ``prob_sum``)
+        with (K, G) ``geo`` and (K,) ``valid`` per label (default: one zero, invalid column)."""
+        k = self.labels.shape[0]
+        return FrameFeatureStats(
+            labels=self.labels,
+            pixel_count=self.pixel_count,
+            cnn_sum=sums,
+            entropy_sum=self.entropy_sum,
+            geo=np.zeros((k, 1), np.float32) if geo is None else geo,
+            geo_valid=np.zeros(k, bool) if valid is None else valid,
+        )
+
+
+def pool_frame(
+    rendered: np.ndarray, cnn_features: np.ndarray, probs: np.ndarray, entropy: np.ndarray
+) -> FramePool:
+    """Per-label sums of the network outputs over R (the pooling half of eqs. 7 and 9).
+
+    Args:
+        rendered: (H, W) int rendered segmentation map R, 0 = no segment, labels >= 0.
+        cnn_features: (S, H, W) float32 per-pixel deep features (channel-first).
+        probs: (N, H, W) float32 per-pixel softmax.
+        entropy: (H, W) float32 per-pixel entropy (eq. 8), nats.
+
+    Returns:
+        :class:`FramePool` for the labels present in R.
+
+    Raises:
+        ValueError: on inconsistent shapes, negative labels or non-finite values on labelled
+        pixels.
+    """
+    r = np.asarray(rendered)
+    if r.ndim != 2 or not np.issubdtype(r.dtype, np.integer):
+        raise ValueError(f"rendered must be a 2-D integer label image, got {r.dtype} {r.shape}")
+    h, w = r.shape
+    for name, a in (("cnn_features", cnn_features), ("probs", probs)):
+        if a.ndim != 3 or a.shape[1:] != (h, w):
+            raise ValueError(f"{name} must be (C, {h}, {w}), got {a.shape}")
+    if entropy.shape != (h, w):
+        raise ValueError(f"entropy must be ({h}, {w}), got {entropy.shape}")
+    flat = r.reshape(-1).astype(np.int64)
+    if flat.size and flat.min() < 0:
+        raise ValueError("rendered labels must be >= 0")
+    n = int(flat.max(initial=0)) + 1
+    counts = np.bincount(flat, minlength=n)
+    present = np.flatnonzero(counts[1:]) + 1
+    sums = []
+    for a in (cnn_features, probs, entropy[None]):
+        values = np.ascontiguousarray(a, dtype=np.float32).reshape(-1, h * w)
+        sums.append(_run_sums(flat, values, n)[present])
+    if not all(np.isfinite(s).all() for s in sums):
+        raise ValueError("network outputs contain non-finite values on labelled pixels")
+    return FramePool(
+        labels=present.astype(np.int64),
+        pixel_count=counts[present].astype(np.int64),
+        cnn_sum=sums[0],
+        entropy_sum=np.ascontiguousarray(sums[2][:, 0]),
+        prob_sum=sums[1],
+    )
+
+
 class SegmentFeatures:
     """Running per-segment features of the 3D segmentation map (eqs. 6, 7, 9).
 

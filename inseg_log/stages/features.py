@@ -1,9 +1,9 @@
 """Feature update stage: incremental per-segment means of f_CNN, f_GEO and entropy (eqs. 6-9).
 
 Memory is O(N_l (S + G + 1)): one row per live segment, never per map element. Labels the map
-merged are merged here by count; labels that left the map are dropped. The per-pixel sums are
-taken where the network computes its features (every 2nd pixel of R at the default 1/2 feature
-resolution; counts are in those pixels), so the 64-channel map is never upsampled.
+merged are merged here by count; labels that left the map are dropped. The frame's per-label
+sums of the network outputs come from the ``pool`` stage (``/pool/segments``), so this stage
+never reads the per-pixel U-Net outputs: a replay from here runs without the network.
 """
 
 from __future__ import annotations
@@ -20,15 +20,14 @@ from inseg_log.algorithms.features import (
     SegmentTable,
 )
 from inseg_log.algorithms.shape_cues import CUE_NAMES, reference_frame, shape_cues
-from inseg_log.arrays import header, pack_array, unpack_array, unpack_image
+from inseg_log.arrays import header, pack_array, unpack_array
 from inseg_log.camera import pose_matrix
 from inseg_log.schemas.inseg.v1.learning_pb2 import SegmentFeatures as SegmentFeaturesMsg
 from inseg_log.stage import Channel, FrameContext, Stage
-from inseg_log.stages.entropy import IMAGE as ENTROPY
 from inseg_log.stages.good import DESCRIPTORS
-from inseg_log.stages.segmap import LABELS, RENDERED
+from inseg_log.stages.pool import POOLED, unpack_pool
+from inseg_log.stages.segmap import LABELS
 from inseg_log.stages.slam import POSE
-from inseg_log.stages.unet import OUTPUTS
 
 SEGMENTS = "/features/segments"
 
@@ -37,12 +36,12 @@ class FeatureUpdateStage(Stage):
     name = "features"
     summary = "incremental per-segment CNN, GOOD, entropy (eqs. 6-9) and shape-cue means"
     config_model = FeatureConfig
-    inputs = (RENDERED, LABELS, OUTPUTS, ENTROPY, DESCRIPTORS, POSE)
+    inputs = (LABELS, POOLED, DESCRIPTORS, POSE)
     outputs = (
         Channel(
             SEGMENTS,
             SegmentFeaturesMsg,
-            doc="frame sums and counts, and the updated per-segment table",
+            doc="the updated per-segment table (means, counts, mean softmax, shape cues)",
             view="feature_memory",
         ),
     )
@@ -65,29 +64,24 @@ class FeatureUpdateStage(Stage):
         for merge in labels_msg.merges:
             for store in self._stores:
                 store.merge(int(merge.absorbed), int(merge.survivor))
-        rendered = unpack_image(inputs[RENDERED]).astype(np.int64)
-        net = inputs[OUTPUTS]
-        entropy = unpack_image(inputs[ENTROPY])
-        probs = net.probs
-        stride = -(-rendered.shape[0] // net.features.shape[1])
-        if stride > 1:  # pool where the features are computed: every stride-th pixel of R
-            rendered, entropy = rendered[::stride, ::stride], entropy[::stride, ::stride]
-            probs = probs[:, ::stride, ::stride]
-        if rendered.shape != net.features.shape[1:]:
+        pooled = unpack_pool(inputs[POOLED])
+        dims = (pooled.cnn_sum.shape[1], pooled.prob_sum.shape[1])
+        if dims != (self.config.cnn_dim, _N_CLASSES):
             raise ValueError(
-                f"feature map {net.features.shape[1:]} does not fit R {rendered.shape}"
+                f"{POOLED} holds {pooled.cnn_sum.shape[1]} feature and "
+                f"{pooled.prob_sum.shape[1]} class sums; expected {self.config.cnn_dim} and "
+                f"{_N_CLASSES}"
             )
         geo_msg = inputs[DESCRIPTORS]
         geo_labels = unpack_array(geo_msg.labels).astype(np.int64)
-        n = int(max(rendered.max(initial=0), geo_labels.max(initial=0))) + 1
+        n = int(max(pooled.labels.max(initial=0), geo_labels.max(initial=0))) + 1
         geo = np.zeros((n, self.config.geo_dim), np.float32)
         geo_valid = np.zeros(n, bool)
         geo[geo_labels] = unpack_array(geo_msg.descriptors)
         geo_valid[geo_labels] = unpack_array(geo_msg.valid)
-        stats = self.store.update(rendered, net.features, entropy, geo, geo_valid)
-        prob_stats = self.probs.update(
-            rendered, probs, entropy, np.zeros((n, 1), np.float32), np.zeros(n, bool)
-        )
+        seen = pooled.labels
+        self.store.apply(pooled.stats(pooled.cnn_sum, geo[seen], geo_valid[seen]))
+        self.probs.apply(pooled.stats(pooled.prob_sum))
         self._update_shape(geo_msg, geo_labels, pose_matrix(inputs[POSE]))
         live = unpack_array(labels_msg.labels).astype(np.int64)
         for store in self._stores:
@@ -101,11 +95,6 @@ class FeatureUpdateStage(Stage):
         return {
             SEGMENTS: SegmentFeaturesMsg(
                 header=header(frame.index, frame.stamp_ns),
-                frame_labels=pack_array(stats.labels.astype("<u4")),
-                frame_pixel_counts=pack_array(stats.pixel_count),
-                frame_cnn_sums=pack_array(stats.cnn_sum),
-                frame_entropy_sums=pack_array(stats.entropy_sum),
-                frame_prob_sums=pack_array(prob_stats.cnn_sum),
                 labels=pack_array(table.labels.astype("<u4")),
                 cnn=pack_array(table.f_cnn),
                 geo=pack_array(table.f_geo),

@@ -14,6 +14,7 @@ from inseg_log.stages.entropy import EntropyStage
 from inseg_log.stages.features import FeatureUpdateStage
 from inseg_log.stages.good import GoodStage
 from inseg_log.stages.merge import MergeStage
+from inseg_log.stages.pool import PoolStage
 from inseg_log.stages.segmap import SegmapStage
 from inseg_log.stages.slam import SlamStage
 from inseg_log.stages.slic import SlicStage
@@ -28,6 +29,7 @@ STAGE_TABLE: tuple[type[Stage], ...] = (
     SegmapStage,
     UNetStage,
     EntropyStage,
+    PoolStage,
     GoodStage,
     FeatureUpdateStage,
     ClusterStage,

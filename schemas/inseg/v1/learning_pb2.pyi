@@ -26,6 +26,22 @@ class GeometricDescriptors(_message.Message):
     centroids: _common_pb2.NdArray
     def __init__(self, header: _Optional[_Union[_common_pb2.Header, _Mapping]] = ..., labels: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., descriptors: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., valid: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., point_counts: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., extents: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., normals: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., centroids: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ...) -> None: ...
 
+class SegmentPool(_message.Message):
+    __slots__ = ("header", "labels", "pixel_counts", "cnn_sums", "entropy_sums", "prob_sums")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    LABELS_FIELD_NUMBER: _ClassVar[int]
+    PIXEL_COUNTS_FIELD_NUMBER: _ClassVar[int]
+    CNN_SUMS_FIELD_NUMBER: _ClassVar[int]
+    ENTROPY_SUMS_FIELD_NUMBER: _ClassVar[int]
+    PROB_SUMS_FIELD_NUMBER: _ClassVar[int]
+    header: _common_pb2.Header
+    labels: _common_pb2.NdArray
+    pixel_counts: _common_pb2.NdArray
+    cnn_sums: _common_pb2.NdArray
+    entropy_sums: _common_pb2.NdArray
+    prob_sums: _common_pb2.NdArray
+    def __init__(self, header: _Optional[_Union[_common_pb2.Header, _Mapping]] = ..., labels: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., pixel_counts: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., cnn_sums: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., entropy_sums: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ..., prob_sums: _Optional[_Union[_common_pb2.NdArray, _Mapping]] = ...) -> None: ...
+
 class SegmentFeatures(_message.Message):
     __slots__ = ("header", "frame_labels", "frame_pixel_counts", "frame_cnn_sums", "frame_entropy_sums", "frame_prob_sums", "labels", "cnn", "geo", "entropy", "pixel_counts", "geo_counts", "mean_probs", "table_bytes", "baseline_bytes", "shape")
     HEADER_FIELD_NUMBER: _ClassVar[int]
