@@ -163,22 +163,117 @@ def run_open3d_isolated(
             raise RuntimeError("Open3D's SLAM pipeline crashed (its process died)") from None
 
 
+def _ground_truth(name: str, frames: Sequence[Frame], what: str = "the ATE") -> np.ndarray:
+    """(N, 4, 4) ground-truth poses of ``frames``; ValueError when a frame has none."""
+    if not frames:
+        raise ValueError(f"{name}: no frames")
+    if any(f.gt_pose is None for f in frames):
+        raise ValueError(f"{name}: every frame needs a ground-truth pose for {what}")
+    return np.array([f.gt_pose for f in frames], np.float64)
+
+
+# Calibration: fewer frames or a camera that hardly moves do not show a trajectory's scale.
+MIN_CALIBRATION_FRAMES = 10
+MIN_CALIBRATION_SPREAD_M = 0.05
+
+
+def calibrate_depth_scale(
+    name: str,
+    frames: Sequence[Frame],
+    config: SlamConfig,
+    tolerance: float = 0.002,
+    max_iterations: int = 4,
+    decimals: int = 3,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Estimate ``slam.depth_scale`` on calibration frames with ground truth.
+
+    Depth biased by a factor ``c`` (measured = c x true) makes the tracked trajectory ``c``
+    times too long (rotations are unaffected), so the scale ``k`` of the similarity (Sim(3),
+    Umeyama) alignment of our trajectory to the ground truth is ``1 / c``. Fixed-point
+    iteration: track ``frames`` with depth scale ``s`` (starting at ``config.depth_scale``),
+    measure ``k``, set ``s <- s k``, until ``|k - 1| <= tolerance`` or ``max_iterations``
+    tracking runs. The result is rounded to ``decimals`` (so ``--set slam.depth_scale=`` with
+    the printed value reproduces it). Only ``frames`` are used: choose them disjoint from the
+    frames you report on.
+
+    Returns a JSON-able dict: ``depth_scale`` (the estimate), ``frames``, ``converged``,
+    ``gt_spread_m`` (RMS distance of the GT camera positions from their centroid) and
+    ``iterations`` (per tracking run: ``depth_scale`` tried, ``sim3_scale``, ``ate_aligned_m``,
+    ``ate_sim3_aligned_m``, ``failures``). Raises ValueError (one line) for frames without
+    ground truth, fewer than ``MIN_CALIBRATION_FRAMES`` frames or a camera whose GT positions
+    spread less than ``MIN_CALIBRATION_SPREAD_M``.
+    """
+    gt = _ground_truth(name, frames, "a depth-scale calibration")
+    if len(frames) < MIN_CALIBRATION_FRAMES:
+        raise ValueError(
+            f"{name}: a depth-scale calibration needs >= {MIN_CALIBRATION_FRAMES} frames, "
+            f"got {len(frames)}"
+        )
+    p = gt[:, :3, 3]
+    spread = float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1))))
+    if spread < MIN_CALIBRATION_SPREAD_M:
+        raise ValueError(
+            f"{name}: the camera moves too little in the calibration frames for a scale "
+            f"(GT positions spread {100 * spread:.1f} cm RMS, >= "
+            f"{100 * MIN_CALIBRATION_SPREAD_M:.0f} cm needed)"
+        )
+    scale = float(config.depth_scale)
+    iterations: list[dict[str, Any]] = []
+    converged = False
+    for _ in range(max_iterations):
+        run = run_ours(frames, config.model_copy(update={"depth_scale": scale}))
+        s = run.summary(gt)
+        iterations.append({
+            "depth_scale": scale, "sim3_scale": s["sim3_scale"],
+            "ate_aligned_m": s["ate_aligned_m"], "ate_sim3_aligned_m": s["ate_sim3_aligned_m"],
+            "failures": s["failures"],
+        })  # fmt: skip
+        if log:
+            log(
+                f"{name}: calibration, depth_scale {scale:.4f}: sim3 scale "
+                f"{s['sim3_scale']:.4f}, ATE {100 * s['ate_aligned_m']:.2f} cm"
+            )
+        new = round(scale * s["sim3_scale"], decimals)
+        if abs(s["sim3_scale"] - 1.0) <= tolerance or new == scale:
+            converged = True
+            break
+        if not 0.5 < new < 2.0:  # slam.depth_scale's bounds: tracking failed, not a bias
+            raise ValueError(
+                f"{name}: the depth-scale calibration left (0.5, 2) ({new:.3f}): check the "
+                "tracking of the calibration frames"
+            )
+        scale = new
+    return {
+        "method": "sim3_fixed_point",
+        "depth_scale": round(scale if converged else new, decimals),
+        "frames": len(frames),
+        "converged": converged,
+        "tolerance": tolerance,
+        "gt_spread_m": spread,
+        "iterations": iterations,
+    }
+
+
 def compare(
     name: str,
     frames: Sequence[Frame],
     config: SlamConfig,
     open3d: bool = True,
     log: Callable[[str], None] | None = None,
+    also_raw: bool = False,
 ) -> dict[str, Any]:
-    """Run both systems on ``frames`` (which need ground-truth poses) and compare them."""
-    if not frames:
-        raise ValueError(f"{name}: no frames")
-    if any(f.gt_pose is None for f in frames):
-        raise ValueError(f"{name}: every frame needs a ground-truth pose for the ATE")
-    gt = np.array([f.gt_pose for f in frames])
+    """Run both systems on ``frames`` (which need ground-truth poses) and compare them.
+
+    Both start at the first frame's ground-truth pose (a window of a sequence starts at its
+    own first frame's). ``also_raw``: where ``config.depth_scale`` is not 1, both systems also
+    run on the unscaled depth (``ours_raw_depth``, ``open3d_raw_depth``).
+    """
+    gt = _ground_truth(name, frames)
     out: dict[str, Any] = {
         "sequence": name,
         "frames": len(frames),
+        "first_frame": int(frames[0].index),  # the window's first frame (its GT pose seeds both)
         "width": int(frames[0].depth.shape[1]),
         "height": int(frames[0].depth.shape[0]),
         "voxel_size_m": config.voxel_size,
@@ -206,19 +301,37 @@ def compare(
                 f"{name}: Open3D ATE {100 * o3['ate_aligned_m']:.2f} cm, "
                 f"{o3['median_wall_ms']:.1f} ms"
             )
+    if also_raw and config.depth_scale != 1.0:
+        raw = config.model_copy(update={"depth_scale": 1.0})
+        out["ours_raw_depth"] = run_ours(frames, raw).summary(gt)
+        if open3d:
+            out["open3d_raw_depth"] = run_open3d_isolated(
+                frames, voxel_size=config.voxel_size, depth_min=config.depth_min,
+                depth_max=config.depth_max, depth_scale=1.0,
+            ).summary(gt)  # fmt: skip
+            out["ratio_ours_over_open3d_raw_depth"] = {
+                "ate_aligned": ours["ate_aligned_m"] / out["open3d_raw_depth"]["ate_aligned_m"]
+            }
+        if log:
+            line = f"{name}: raw depth: ours ATE {100 * out['ours_raw_depth']['ate_aligned_m']:.2f}"
+            if open3d:
+                line += f", Open3D {100 * out['open3d_raw_depth']['ate_aligned_m']:.2f}"
+            log(line + " cm")
     return out
 
 
 def format_results(results: Sequence[dict[str, Any]]) -> str:
     """A plain-text table of :func:`compare` results."""
     lines = [
-        "sequence                         frames   ours ATE (sim3)   Open3D ATE (sim3)  "
+        "sequence                            frames   ours ATE (sim3)   Open3D ATE (sim3)  "
         "ours ms (cpu)   Open3D ms (cpu)",
     ]
     for r in results:
         o = r["ours"]
+        first = r.get("first_frame", 0)
+        window = f"{first}-{first + r['frames'] - 1}"
         row = (
-            f"{r['sequence'][:32]:<32} {r['frames']:>6}   {100 * o['ate_aligned_m']:5.2f} "
+            f"{r['sequence'][:32]:<32} {window:>9}   {100 * o['ate_aligned_m']:5.2f} "
             f"({100 * o['ate_sim3_aligned_m']:4.2f}) cm"
         )
         if "open3d" in r:
@@ -230,5 +343,17 @@ def format_results(results: Sequence[dict[str, Any]]) -> str:
             )
         else:
             row += f"   {'-':>21}   {o['median_wall_ms']:5.1f} ({o['median_cpu_ms']:5.1f})"
+        if r.get("depth_scale", 1.0) != 1.0:
+            row += f"   depth_scale {r['depth_scale']:.3f}"
         lines.append(row)
+        if "ours_raw_depth" in r:
+            o, p = r["ours_raw_depth"], r.get("open3d_raw_depth")
+            row = (
+                f"{'  raw depth (depth_scale 1)':<32} {window:>9}   "
+                f"{100 * o['ate_aligned_m']:5.2f} ({100 * o['ate_sim3_aligned_m']:4.2f}) cm"
+            )
+            if p:
+                a, b = 100 * p["ate_aligned_m"], 100 * p["ate_sim3_aligned_m"]
+                row += f"   {a:5.2f} ({b:4.2f}) cm"
+            lines.append(row)
     return "\n".join(lines)

@@ -1,6 +1,7 @@
 """Compare our SLAM with Open3D's tensor SLAM side by side: aligned ATE, time per frame, ratio.
 
-inseg-log bench-slam SOURCE [SOURCE ...] [--frames N] [--json OUT] [--no-open3d] [--set slam.K=V]
+inseg-log bench-slam SOURCE [SOURCE ...] [--first N] [--frames N] [--calibrate-depth-scale N|A-B]
+    [--also-raw] [--json OUT] [--no-open3d] [--set slam.K=V]
 """
 
 from __future__ import annotations
@@ -22,7 +23,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="sources with ground-truth poses: 7scenes:PATH | tum:PATH | icl:PATH | "
         "synthetic:seed=N (use training seeds, >= 1000)",
     )
-    parser.add_argument("--frames", type=int, default=200, help="frames per source (default 200)")
+    parser.add_argument(
+        "--first",
+        type=int,
+        default=0,
+        metavar="N",
+        help="start at the source's frame N (0-based; both systems start at its ground-truth "
+        "pose); with N > 0 the window of --frames frames must lie inside the sequence",
+    )
+    parser.add_argument(
+        "--frames", type=int, default=200, help="frames per source from --first (default 200)"
+    )
+    parser.add_argument(
+        "--calibrate-depth-scale",
+        metavar="N|A-B",
+        help="estimate slam.depth_scale per source on its frames 0..N-1 (or A..B) (our SLAM "
+        "against the ground truth, similarity-alignment scale, iterated) and run the comparison "
+        "with it; report on other frames (--first, --frames) for a held-out figure",
+    )
+    parser.add_argument(
+        "--also-raw",
+        action="store_true",
+        help="where the depth scale is not 1, also run both systems on the unscaled depth",
+    )
     parser.add_argument("--width", type=int, default=320, help="processing width (default 320)")
     parser.add_argument("--height", type=int, default=240, help="processing height (default 240)")
     parser.add_argument("--json", type=Path, metavar="OUT", help="write the results as JSON")
@@ -32,27 +55,93 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_options(parser)
 
 
+def _frame_range(text: str) -> tuple[int, int]:
+    """``N`` -> (0, N - 1), ``A-B`` -> (A, B): an inclusive range of frames; InputError if bad."""
+    from inseg_log.errors import InputError
+
+    bad = InputError(
+        f"--calibrate-depth-scale {text!r}: give N (frames 0..N-1) or A-B (frames A..B, A < B)"
+    )
+    try:
+        parts = [int(p) for p in text.split("-")] if text.count("-") <= 1 else []
+    except ValueError:
+        raise bad from None
+    if len(parts) == 1 and parts[0] > 0:
+        return 0, parts[0] - 1
+    if len(parts) == 2 and 0 <= parts[0] < parts[1]:
+        return parts[0], parts[1]
+    raise bad
+
+
+def _window(
+    spec: str, frames: list, first: int, count: int, calibrate: tuple[int, int] | None
+) -> list:
+    """The frames [first, first + count) of a source's ``frames``; InputError when outside."""
+    from inseg_log.errors import InputError
+
+    n = len(frames)
+    if first >= n:
+        raise InputError(f"{spec}: --first {first} is outside the sequence ({n} frames)")
+    if first > 0 and first + count > n:
+        raise InputError(
+            f"{spec}: frames {first}-{first + count - 1} are outside the sequence ({n} frames)"
+        )
+    if calibrate is not None and calibrate[1] >= n:
+        raise InputError(
+            f"{spec}: calibration frames {calibrate[0]}-{calibrate[1]} are outside the "
+            f"sequence ({n} frames)"
+        )
+    return frames[first : first + count]
+
+
 def run(args: argparse.Namespace) -> int:
     from inseg_log.errors import InputError, InsegError
-    from inseg_log.replayer.slam_benchmark import compare, format_results
+    from inseg_log.replayer.slam_benchmark import calibrate_depth_scale, compare, format_results
     from inseg_log.sources.spec import open_source
 
     if args.frames <= 0:
         raise InputError("--frames must be > 0")
+    if args.first < 0:
+        raise InputError("--first must be >= 0")
+    calibrate = None
+    if args.calibrate_depth_scale is not None:
+        calibrate = _frame_range(args.calibrate_depth_scale)
     config = config_from_args(args).slam
     results = []
+
+    def log(message: str) -> None:
+        print(message, file=sys.stderr)
+
     for spec in args.sources:
-        source = open_source(spec, args.width, args.height, frames=args.frames)
-        frames = list(source)
+        need = max(args.first + args.frames, calibrate[1] + 1 if calibrate else 0)
+        frames = list(open_source(spec, args.width, args.height, frames=need))
+        window = _window(spec, frames, args.first, args.frames, calibrate)
+        cfg, calibration = config, None
         try:
-            results.append(
-                compare(spec, frames, config, open3d=not args.no_open3d,
-                        log=lambda m: print(m, file=sys.stderr))
-            )  # fmt: skip
+            if calibrate is not None:
+                a, b = calibrate
+                calibration = calibrate_depth_scale(spec, frames[a : b + 1], config, log=log)
+                last = args.first + len(window) - 1
+                calibration.update(
+                    first_frame=a,
+                    last_frame=b,
+                    held_out=b < args.first or a > last,  # no reported frame chose the scale
+                )
+                cfg = config.model_copy(update={"depth_scale": calibration["depth_scale"]})
+                scale = calibration["depth_scale"]
+                print(
+                    f"{spec}: depth_scale {scale} (calibrated on frames {a}-{b}; "
+                    f"--set slam.depth_scale={scale})"
+                )
+            result = compare(spec, window, cfg, open3d=not args.no_open3d, log=log,
+                             also_raw=args.also_raw)  # fmt: skip
         except ValueError as exc:
             raise InputError(str(exc)) from None
         except RuntimeError as exc:
             raise InsegError(str(exc)) from None
+        if calibration is not None:
+            result["calibration"] = calibration
+        results.append(result)
     print(format_results(results))
     if args.json:
         doc = {
