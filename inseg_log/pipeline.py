@@ -319,10 +319,10 @@ class Pipeline:
                     continue
                 if any(name not in prior.finished for prior in earlier):
                     continue
-                job.started.add(name)
-                self._running += 1
                 view = self._view(stage, job.available)
                 future = self._executor.submit(self._run_job_stage, job, stage, view)
+                job.started.add(name)
+                self._running += 1
                 future.add_done_callback(partial(self._on_done, job, stage))
 
     def _run_job_stage(self, job: FrameJob, stage: Stage, view: dict[str, Any]) -> StageRun:
@@ -332,17 +332,22 @@ class Pipeline:
         return run
 
     def _on_done(self, job: FrameJob, stage: Stage, future: Future[StageRun]) -> None:
+        """A stage run ended (in its worker): record it and start what it made ready."""
         with self._cond:
-            self._running -= 1
-            error = future.exception()
-            if error is not None:
-                job.failure = job.failure or error
-            else:
-                run = future.result()
-                job.finished[stage.name] = run
-                job.available.update(run.outputs)
-            self._schedule()
-            self._cond.notify_all()
+            try:
+                self._running -= 1
+                error = future.exception()
+                if error is not None:
+                    job.failure = job.failure or error
+                else:
+                    run = future.result()
+                    job.finished[stage.name] = run
+                    job.available.update(run.outputs)
+                self._schedule()
+            except BaseException as exc:  # e.g. workers shut down: fail the frame, never hang
+                job.failure = job.failure or exc
+            finally:
+                self._cond.notify_all()
 
     def _view(self, stage: Stage, available: Mapping[str, Any]) -> dict[str, Any]:
         view = {t: available[t] for t in stage.inputs}
