@@ -671,14 +671,16 @@ def _unrecorded_run(frames: FrameList, config: Any, warmup: int) -> list[float]:
     from inseg_log.stages.table import STAGE_TABLE
 
     def run(items: Sequence[Frame]) -> list[float]:
-        out = []
+        """Time per frame as the recorder counts it: since the previous frame was done (frames
+        overlap, ``recorder.frames_in_flight``)."""
+        encoding = config.camera.depth_encoding
+        frames = (
+            (FrameContext(f.index, f.timestamp_ns), frame_messages(f, encoding)) for f in items
+        )
         with Pipeline(STAGE_TABLE, config, run=make_run_context(config)) as pipeline:
-            for frame in items:
-                t0 = time.perf_counter()
-                inputs = frame_messages(frame, config.camera.depth_encoding)
-                pipeline.process(FrameContext(frame.index, frame.timestamp_ns), inputs)
-                out.append((time.perf_counter() - t0) * 1e3)
-        return out
+            t0 = time.perf_counter()
+            marks = [time.perf_counter() for _ in pipeline.stream(frames)]
+        return [float(v) for v in np.diff([t0, *marks]) * 1e3]
 
     if warmup:
         run(frames.frames[:warmup])
