@@ -79,8 +79,11 @@ class RecordSummary:
     #: (frame, "stage: reason") of frames a stage could not process (recorded as skipped).
     failed_frames: list[tuple[int, str]] = field(default_factory=list)
     stage_ms: dict[str, list[float]] = field(default_factory=dict)
-    #: Wall ms of each processed frame (pipeline and writing; the first one is the warm-up).
+    #: Wall ms per processed frame: since the previous frame was done, or since its own start
+    #: when that was later (frames overlap; the first one is the warm-up).
     frame_ms: list[float] = field(default_factory=list)
+    #: Wall ms of each processed frame from its submission to the pipeline to its end.
+    latency_ms: list[float] = field(default_factory=list)
 
     @property
     def ms_per_frame(self) -> float:
@@ -275,6 +278,7 @@ class Recorder:
         done = time.perf_counter()
         started = self._submitted_at.pop(ctx.index)
         frame_ms = (done - max(started, self._last_done or started)) * 1e3
+        self.summary.latency_ms.append((done - started) * 1e3)
         self._last_done = done
         self._processed_count += 1
         self._since_restore.append((ctx, inputs))

@@ -305,6 +305,10 @@ class BenchResult:
     cuda_device: str | None = None
     machine: str = ""
     overrides: list[str] = field(default_factory=list)
+    #: Per processed frame, ms from its submission to the pipeline to its end (frames overlap:
+    #: the latency, against ``recorded_ms``, the time per frame).
+    latency_ms: list[float] = field(default_factory=list)
+    frames_in_flight: int = 1
 
     @property
     def total(self) -> dict[str, float]:
@@ -464,7 +468,8 @@ class BenchResult:
         ate_rmse_m, ate_rmse_unaligned_m, map_building {median_ms, frames_20_39_ms,
         frames_180_199_ms, growth_ratio}, cluster_id_changes {frames, mean, median, p90},
         replay_cluster_ms_per_frame, replay_cluster_speedup, machine, device, cuda_device,
-        frames, source, overrides, per_frame_ms {recorded, unrecorded}, memory_curve."""
+        frames, source, overrides, frames_in_flight, latency_median_ms, latency_p90_ms,
+        per_frame_ms {recorded, unrecorded}, memory_curve."""
         total = self.total
         unrec = time_stats(self.unrecorded_ms)
         stages = {}
@@ -488,6 +493,9 @@ class BenchResult:
             "total_p90_ms": total["p90_ms"],
             "total_mean_ms": total["mean_ms"],
             "hz": 1e3 / total["median_ms"],
+            "frames_in_flight": self.frames_in_flight,
+            "latency_median_ms": time_stats(self.latency_ms)["median_ms"],
+            "latency_p90_ms": time_stats(self.latency_ms)["p90_ms"],
             "unrecorded_median_ms": unrec["median_ms"],
             "unrecorded_hz": 1e3 / unrec["median_ms"] if self.unrecorded_ms else float("nan"),
             "recording_overhead": self.recording_overhead,
@@ -567,6 +575,8 @@ def summary_lines(js: Mapping[str, Any]) -> list[str]:
     """CPU totals, critical path, growth window, memory, replay ratios and load, as text."""
     cpu, crit, growth, mem = js["cpu_total"], js["critical_path"], js["growth"], js["memory"]
     lines = [
+        f"{js.get('frames_in_flight', 1)} frames in flight: latency (a frame's submission to its "
+        f"end) median {_f(js.get('latency_median_ms'))} ms, p90 {_f(js.get('latency_p90_ms'))} ms",
         f"CPU per frame: stages {_f(cpu['stages_median_ms'])} ms (median of the summed stage "
         f"thread CPU), process {_f(cpu['process_median_ms'])} ms median, "
         f"{_f(cpu['process_mean_ms'])} mean (floor on {os.cpu_count()} cores: "
@@ -898,6 +908,8 @@ def run_bench(
         cuda_device=cuda_name,
         machine=machine_description(),
         overrides=list(overrides),
+        latency_ms=list(summary.latency_ms),
+        frames_in_flight=config.recorder.frames_in_flight,
     )
 
 

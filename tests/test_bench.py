@@ -101,6 +101,11 @@ def test_bench_json_has_every_key_with_sane_values(
     # wall-clock per frame is at least the slowest stage and at most the sum of all stages
     medians = [s["median_ms"] for s in js["stages"].values()]
     assert max(medians) * 0.5 < total
+    # a frame's latency (submission to end) covers at least its slowest stage, and with frames
+    # overlapping it is no shorter than the time per frame
+    assert js["frames_in_flight"] == 2
+    assert js["latency_median_ms"] >= max(medians) * 0.9
+    assert js["latency_median_ms"] >= total * 0.9
     assert len(js["per_frame_ms"]["recorded"]) == len(js["per_frame_ms"]["unrecorded"]) == 4
     assert 0.2 < js["recording_overhead"] < 5.0
     size = (tmp_path / "work" / "bench.mcap").stat().st_size
