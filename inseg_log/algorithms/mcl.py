@@ -734,15 +734,18 @@ def _keep_largest(acc, cols, count, k, scratch, ties):
 
 
 @numba.njit(cache=True, nogil=True)
-def _sparse_mcl_step(indptr, indices, data, inflation, threshold, top_k):
+def _sparse_mcl_step(indptr, indices, data, inflation, threshold, top_k, changed):
     """One MCL iteration on CSR T: expansion T @ T, inflation, pruning (entries below
     ``threshold`` of the row total, never the row maximum; then all but the ``top_k`` largest
     when ``top_k`` > 0, ties to the lower index), renormalisation.
 
     Each entry's expansion sum runs over the row's stored order of k, and row totals over the
-    order in which columns are first touched, so the result is a function of the stored matrix
-    alone (column indices within a row are not sorted). Returns the new CSR arrays and
-    max |T' - T|.
+    order in which columns are first touched, so a new row is a function of the stored old row
+    i and the stored rows k it holds alone (column indices within a row are not sorted).
+    ``changed`` (n,) bool says which stored rows differ from the previous iteration's (all True
+    on the first): a row that did not change and holds only unchanged rows k would be computed
+    from the same inputs as last time, so it is copied instead, bit for bit the same. Returns
+    the new CSR arrays, max |T' - T| and the new ``changed``.
     """
     n = indptr.shape[0] - 1
     bound = 0  # entries the expansion can produce: per row at most n (a dense graph: n^2)
@@ -758,25 +761,38 @@ def _sparse_mcl_step(indptr, indices, data, inflation, threshold, top_k):
     acc = np.zeros(n)
     old = np.zeros(n)
     mark = np.full(n, -1, dtype=np.int64)
-    touched = np.empty(n, dtype=np.int64)
+    touched = np.empty(n + 1, dtype=np.int64)  # + 1: the branch-free append's spare slot
     scratch = np.empty(n)
     ties = np.empty(n, dtype=np.int64)
     square = inflation == 2.0
     delta = 0.0
     pos = 0
+    now_changed = np.zeros(n, dtype=np.bool_)
     for i in range(n):
+        fixed = not changed[i]
+        if fixed:
+            for p in range(indptr[i], indptr[i + 1]):
+                if changed[indices[p]]:
+                    fixed = False
+                    break
+        if fixed:  # same inputs as last iteration: the same row again
+            for p in range(indptr[i], indptr[i + 1]):
+                out_idx[pos] = indices[p]
+                out_val[pos] = data[p]
+                pos += 1
+            out_ptr[i + 1] = pos
+            continue
+        start = pos
         n_touched = 0
         for p in range(indptr[i], indptr[i + 1]):
             k = indices[p]
             tik = data[p]
             for q in range(indptr[k], indptr[k + 1]):
                 j = indices[q]
-                if mark[j] != i:
-                    mark[j] = i
-                    acc[j] = 0.0
-                    touched[n_touched] = j
-                    n_touched += 1
-                acc[j] += tik * data[q]
+                touched[n_touched] = j  # kept (count advanced) only on j's first touch
+                n_touched += mark[j] != i
+                mark[j] = i
+                acc[j] += tik * data[q]  # acc is all zero between rows: 0 + first term
         cols = touched  # first-touch order: fixed by the matrix, so sums stay deterministic
         total = 0.0
         peak = 0.0
@@ -818,8 +834,35 @@ def _sparse_mcl_step(indptr, indices, data, inflation, threshold, top_k):
             old[j] = 0.0
         for c in range(kept_n):
             old[cols[c]] = 0.0
+            acc[cols[c]] = 0.0  # pruned entries were zeroed above: acc is all zero again
         out_ptr[i + 1] = pos
-    return out_ptr, out_idx[:pos].copy(), out_val[:pos].copy(), delta
+        same = pos - start == indptr[i + 1] - indptr[i]
+        if same:
+            for c in range(pos - start):
+                p = indptr[i] + c
+                if out_idx[start + c] != indices[p] or out_val[start + c] != data[p]:
+                    same = False
+                    break
+        now_changed[i] = not same
+    return out_ptr, out_idx[:pos].copy(), out_val[:pos].copy(), delta, now_changed
+
+
+@numba.njit(cache=True, nogil=True)
+def _sparse_mcl_run(indptr, indices, data, inflation, threshold, top_k, tol, max_iter):
+    """:func:`_sparse_mcl_step` until max |T' - T| < ``tol`` or ``max_iter`` iterations.
+    Returns the final CSR arrays, the iterations run and whether it converged."""
+    changed = np.ones(indptr.shape[0] - 1, dtype=np.bool_)
+    n_iter = 0
+    converged = False
+    for it in range(1, max_iter + 1):
+        n_iter = it
+        indptr, indices, data, delta, changed = _sparse_mcl_step(
+            indptr, indices, data, inflation, threshold, top_k, changed
+        )
+        if delta < tol:
+            converged = True
+            break
+    return indptr, indices, data, n_iter, converged
 
 
 @numba.njit(cache=True, nogil=True)
@@ -880,18 +923,52 @@ def markov_cluster_sparse(similarity: sp.csr_matrix | np.ndarray, config: MclCon
     t = sp.diags(np.where(totals > 0, 1.0 / np.where(totals > 0, totals, 1.0), 0.0)) @ t
     t = t.tocsr()
     t.sort_indices()
-    indptr, indices, data = t.indptr.astype(np.int64), t.indices.astype(np.int64), t.data
-    converged, n_iter = False, 0
+    return _mcl_csr(t.indptr.astype(np.int64), t.indices.astype(np.int64), t.data, config)
+
+
+def _mcl_csr(
+    indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, config: MclConfig
+) -> MclResult:
+    """MCL iterations and the clusters of a row-stochastic CSR T (int64 indices, columns
+    ascending within each row)."""
     top_k = config.prune_top_k if config.prune_top_k is not None else 0
-    for n_iter in range(1, config.max_iter + 1):  # noqa: B007 (reported after the loop)
-        indptr, indices, data, delta = _sparse_mcl_step(
-            indptr, indices, data, config.inflation, config.prune_threshold, top_k
-        )
-        if delta < config.tol:
-            converged = True
-            break
+    indptr, indices, data, n_iter, converged = _sparse_mcl_run(
+        indptr, indices, data, config.inflation, config.prune_threshold, top_k,
+        config.tol, config.max_iter,
+    )  # fmt: skip
     target = _sparse_targets(indptr, indices, data, config.attractor_tol, config.assignment_tol)
-    return MclResult(*_components(target), n_iter, converged)
+    assignment, n_clusters = _target_components(target)
+    return MclResult(assignment, int(n_clusters), int(n_iter), bool(converged))
+
+
+@numba.njit(cache=True, nogil=True)
+def _target_components(target: np.ndarray) -> tuple[np.ndarray, int]:
+    """:func:`_components` by union-find: clusters as connected components of
+    node -> target, numbered by smallest member (the same numbering, without scipy)."""
+    n = target.shape[0]
+    parent = np.arange(n)
+    for i in range(n):
+        a, b = i, target[i]
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        while parent[b] != b:
+            parent[b] = parent[parent[b]]
+            b = parent[b]
+        if a != b:
+            parent[max(a, b)] = min(a, b)
+    number = np.full(n, -1, dtype=np.int64)
+    out = np.empty(n, dtype=np.int64)
+    count = 0
+    for i in range(n):
+        r = i
+        while parent[r] != r:
+            r = parent[r]
+        if number[r] < 0:
+            number[r] = count
+            count += 1
+        out[i] = number[r]
+    return out, count
 
 
 def _self_loops(t: sp.csr_matrix, config: MclConfig) -> np.ndarray:
@@ -1032,10 +1109,153 @@ def cluster_segments(
         d = cache.distances(labels, inputs)
     else:
         d = inputs.rows(np.arange(inputs.n))
+    if config.knn is not None and config.expansion == 2 and config.self_loop != "max":
+        return _mcl_csr(*_transition_csr(d, config), config)
     graph = similarity_graph(d, config)
     if config.knn is not None and config.expansion == 2:
         return markov_cluster_sparse(graph, config)
     return markov_cluster(graph.toarray(), config)
+
+
+def _transition_csr(d: np.ndarray, config: MclConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The row-stochastic CSR T that :func:`markov_cluster_sparse` makes of
+    ``similarity_graph(d, config)`` (self-loops "one" or "keep", both 1 on this graph), built
+    without scipy: the same entries, the same values bit for bit (the same ``np.exp`` over the
+    same edge order, the same ``np.add.reduceat`` row totals), columns ascending.
+
+    Returns int64 ``indptr`` (L + 1,), int64 ``indices`` and float64 ``data``.
+    """
+    n = d.shape[0]
+    if n == 0:
+        return np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0)
+    if config.knn is not None and config.knn < n - 1:
+        ptr, idx = _symmetric_knn_edges(_knn_lists(np.ascontiguousarray(d), config.knn))
+    else:
+        ptr, idx = _all_pairs(n)
+    rows = np.repeat(np.arange(n), np.diff(ptr))
+    values = np.exp(-config.eta * d[rows, idx])
+    keep = values >= config.similarity_threshold if config.similarity_threshold > 0 else None
+    if keep is not None:
+        rows, idx, values = rows[keep], idx[keep], values[keep]
+    indptr, indices, data = _transposed_with_diagonal(rows, idx, values, n)
+    totals = np.add.reduceat(data, indptr[:-1])  # every row holds its diagonal: none empty
+    scale = np.where(totals > 0, 1.0 / np.where(totals > 0, totals, 1.0), 0.0)
+    data = np.repeat(scale, np.diff(indptr)) * data
+    if not data.all():  # a product that underflowed: scipy's product drops it
+        indptr, indices, data = _drop_zeros(indptr, indices, data)
+    return indptr, indices, data
+
+
+@numba.njit(cache=True, nogil=True)
+def _symmetric_knn_edges(nearest: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """CSR (indptr, indices) of the edges i - j where either end has the other among its
+    (n, k) ``nearest``, columns ascending; no diagonal."""
+    n, k = nearest.shape
+    mark = np.full(n, -1, dtype=np.int64)
+    degree = np.zeros(n, dtype=np.int64)
+    for i in range(n):
+        for c in range(k):
+            degree[nearest[i, c]] += 1
+    rev_ptr = np.zeros(n + 1, dtype=np.int64)
+    for i in range(n):
+        rev_ptr[i + 1] = rev_ptr[i] + degree[i]
+    fill = rev_ptr[:-1].copy()
+    rev = np.empty(n * k, dtype=np.int64)
+    for i in range(n):
+        for c in range(k):
+            j = nearest[i, c]
+            rev[fill[j]] = i
+            fill[j] += 1
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    indices = np.empty(2 * n * k, dtype=np.int64)
+    pos = 0
+    for i in range(n):
+        start = pos
+        for c in range(k):
+            j = nearest[i, c]
+            if mark[j] != i:
+                mark[j] = i
+                indices[pos] = j
+                pos += 1
+        for p in range(rev_ptr[i], rev_ptr[i + 1]):
+            j = rev[p]
+            if mark[j] != i:
+                mark[j] = i
+                indices[pos] = j
+                pos += 1
+        indices[start:pos] = np.sort(indices[start:pos])
+        indptr[i + 1] = pos
+    return indptr, indices[:pos].copy()
+
+
+@numba.njit(cache=True, nogil=True)
+def _all_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """CSR (indptr, indices) of every off-diagonal pair of n nodes, columns ascending."""
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    indices = np.empty(n * (n - 1), dtype=np.int64)
+    pos = 0
+    for i in range(n):
+        for j in range(n):
+            if j != i:
+                indices[pos] = j
+                pos += 1
+        indptr[i + 1] = pos
+    return indptr, indices
+
+
+@numba.njit(cache=True, nogil=True)
+def _transposed_with_diagonal(rows, cols, values, n):
+    """CSR of the transpose of the (n, n) matrix with off-diagonal entries ``values`` at
+    (``rows``, ``cols``) (row-major order, no duplicates) and 1 on the diagonal; zero entries
+    dropped; columns ascending."""
+    count = np.ones(n, dtype=np.int64)  # the diagonal
+    for e in range(rows.shape[0]):
+        if values[e] != 0.0:
+            count[cols[e]] += 1
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    for i in range(n):
+        indptr[i + 1] = indptr[i] + count[i]
+    fill = indptr[:-1].copy()
+    indices = np.empty(indptr[n], dtype=np.int64)
+    data = np.empty(indptr[n])
+    e = 0
+    for i in range(n):  # source rows ascending, so every output row's columns ascend
+        while e < rows.shape[0] and rows[e] == i and cols[e] < i:
+            if values[e] != 0.0:
+                j = cols[e]
+                indices[fill[j]] = i
+                data[fill[j]] = values[e]
+                fill[j] += 1
+            e += 1
+        indices[fill[i]] = i
+        data[fill[i]] = 1.0
+        fill[i] += 1
+        while e < rows.shape[0] and rows[e] == i:
+            if values[e] != 0.0:
+                j = cols[e]
+                indices[fill[j]] = i
+                data[fill[j]] = values[e]
+                fill[j] += 1
+            e += 1
+    return indptr, indices, data
+
+
+@numba.njit(cache=True, nogil=True)
+def _drop_zeros(indptr, indices, data):
+    """The CSR arrays without their zero entries."""
+    n = indptr.shape[0] - 1
+    out_ptr = np.zeros(n + 1, dtype=np.int64)
+    out_idx = np.empty(indices.shape[0], dtype=np.int64)
+    out_val = np.empty(data.shape[0])
+    pos = 0
+    for i in range(n):
+        for p in range(indptr[i], indptr[i + 1]):
+            if data[p] != 0.0:
+                out_idx[pos] = indices[p]
+                out_val[pos] = data[p]
+                pos += 1
+        out_ptr[i + 1] = pos
+    return out_ptr, out_idx[:pos].copy(), out_val[:pos].copy()
 
 
 class ClusterTracker:
@@ -1075,11 +1295,11 @@ class ClusterTracker:
         cluster_id = np.zeros(n_clusters, dtype=np.int64)
         _, prev_pos, cur_pos = np.intersect1d(self._labels, labels, return_indices=True)
         if prev_pos.size:
-            pairs, overlap = np.unique(
-                np.stack([self._ids[prev_pos], assignment[cur_pos]], axis=1),
-                axis=0,
-                return_counts=True,
+            # (old id, new cluster) pairs as one key each: np.unique's order is the rows' order
+            keys, overlap = np.unique(
+                self._ids[prev_pos] * n_clusters + assignment[cur_pos], return_counts=True
             )
+            pairs = np.stack([keys // n_clusters, keys % n_clusters], axis=1)
             order = np.lexsort((pairs[:, 1], pairs[:, 0], -overlap))
             used_old: set[int] = set()
             for old, new in pairs[order]:
