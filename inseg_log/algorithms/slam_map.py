@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
@@ -24,6 +25,78 @@ _DTYPES = (o3c.float32, o3c.float32, o3c.int32, o3c.float32)
 _NP_DTYPES = (np.float32, np.float32, np.int32, np.float32)
 BLOCK_RES = 8
 VOXELS_PER_BLOCK = BLOCK_RES**3
+
+
+@numba.njit(cache=True, nogil=True)
+def _count_positive(values: np.ndarray, rows: np.ndarray) -> int:
+    """Entries > 0 in the ``rows`` of ``values`` (R, C); rows may repeat (counted each time)."""
+    total = 0
+    for r in rows:
+        for v in values[r]:
+            if v > 0:
+                total += 1
+    return total
+
+
+@numba.njit(cache=True, nogil=True)
+def finish_render(
+    depth: np.ndarray,
+    vertex: np.ndarray,
+    normal: np.ndarray,
+    index8: np.ndarray,
+    ratio8: np.ndarray,
+    tsdf: np.ndarray,
+    trunc_m: np.float32,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Open3D's ray cast -> the surface at the projective TSDF's zero crossing, in one pass.
+
+    Args:
+        depth: (H, W) float32 ray-cast depth, m (0 = no hit).
+        vertex, normal: (H, W, 3) float32 camera-frame vertex (m) and normal of the ray cast.
+        index8, ratio8: (H, W, 8) int64 voxel indices and float32 trilinear weights of the hit.
+        tsdf: (V,) float32 the grid's TSDF values (in truncation units).
+        trunc_m: the truncation distance, m (float32).
+
+    Returns:
+        depth (H, W) float32 (0 = no hit), vertex and normal (H, W, 3) float32 (0 there; normals
+        face the camera), element_index (H, W) int64 (the heaviest voxel, -1 = no hit).
+        Per pixel: sdf = sum_k tsdf[index8_k] ratio8_k (numpy's pairwise order for 8 terms),
+        depth' = depth + sdf trunc_m, vertex scaled by depth' / depth; all float32, the same
+        values as the vectorised numpy expressions this replaces.
+    """
+    h, w = depth.shape
+    out_depth = np.zeros((h, w), np.float32)
+    out_vertex = np.zeros((h, w, 3), np.float32)
+    out_normal = np.zeros((h, w, 3), np.float32)
+    out_index = np.full((h, w), -1, np.int64)
+    for y in range(h):
+        for x in range(w):
+            d = depth[y, x]
+            if not d > 0:
+                continue
+            p = np.empty(8, np.float32)
+            for k in range(8):
+                p[k] = tsdf[index8[y, x, k]] * ratio8[y, x, k]
+            sdf = ((p[0] + p[1]) + (p[2] + p[3])) + ((p[4] + p[5]) + (p[6] + p[7]))
+            corrected = np.float32(d + np.float32(sdf * trunc_m))
+            if not corrected > 0:
+                continue
+            scale = np.float32(corrected / d)
+            out_depth[y, x] = corrected
+            dot = np.float32(0.0)
+            for c in range(3):
+                v = np.float32(vertex[y, x, c] * scale)
+                out_vertex[y, x, c] = v
+                dot = np.float32(dot + np.float32(normal[y, x, c] * v))
+            sign = np.float32(-1.0) if dot > 0 else np.float32(1.0)
+            for c in range(3):
+                out_normal[y, x, c] = normal[y, x, c] * sign
+            best = 0
+            for k in range(1, 8):
+                if ratio8[y, x, k] > ratio8[y, x, best]:
+                    best = k
+            out_index[y, x] = index8[y, x, best]
+    return out_depth, out_vertex, out_normal, out_index
 
 
 def _range_factor(width: int, height: int) -> int:
@@ -96,7 +169,7 @@ class LabelledTsdfMap:
         buf, found = hm.find(blocks)
         found_np = found.numpy()
         weight = self._flat("weight").reshape(-1, VOXELS_PER_BLOCK)
-        before = int((weight[buf.numpy()[found_np].reshape(-1)] > 0).sum())
+        before = _count_positive(weight, buf.numpy()[found_np].reshape(-1))
         self.grid.integrate(
             blocks, o3d.t.geometry.Image(depth), k, extrinsic, 1.0, depth_max, trunc
         )
@@ -107,7 +180,7 @@ class LabelledTsdfMap:
         self._flat("label").reshape(-1, VOXELS_PER_BLOCK)[new] = 0
         self._flat("label_conf").reshape(-1, VOXELS_PER_BLOCK)[new] = 0.0
         weight = self._flat("weight").reshape(-1, VOXELS_PER_BLOCK)
-        self.n_observed += int((weight[buf_np] > 0).sum()) - before
+        self.n_observed += _count_positive(weight, buf_np) - before
 
     def render(
         self,
@@ -131,26 +204,18 @@ class LabelledTsdfMap:
             weight_threshold=weight_threshold, trunc_voxel_multiplier=trunc,
             range_map_down_factor=_range_factor(width, height),
         )  # fmt: skip
-        depth = out["depth"].numpy()[..., 0]
-        hit = depth > 0
-        index8, ratio8 = out["index"].numpy(), out["interp_ratio"].numpy()
         # Open3D's zero crossing is off by up to a voxel (it doubles the offset of the surface
         # from the last voxel plane). One Newton step on the trilinear projective TSDF along
         # the pixel's ray fixes it: the projective sdf is the depth difference itself.
-        sdf = np.sum(self._flat("tsdf")[np.where(hit[..., None], index8, 0)] * ratio8, axis=-1)
-        corrected = np.where(hit, depth + sdf * (trunc * self.voxel_size), 0).astype(np.float32)
-        scale = np.divide(corrected, depth, out=np.zeros_like(corrected), where=hit)
-        hit &= corrected > 0
-        depth = np.where(hit, corrected, 0).astype(np.float32)
-        vertex = np.where(hit[..., None], out["vertex"].numpy() * scale[..., None], 0)
-        vertex = vertex.astype(np.float32)
-        normal = np.where(hit[..., None], out["normal"].numpy(), 0).astype(np.float32)
-        # Orient normals towards the camera (Open3D's gradient sign depends on the TSDF side).
-        flip = np.sum(normal * vertex, axis=-1) > 0
-        normal[flip] *= -1
-        nearest = np.argmax(ratio8, axis=-1)
-        index = np.take_along_axis(index8, nearest[..., None], axis=-1)[..., 0]
-        index = np.where(hit, index, -1).astype(np.int64)
+        depth, vertex, normal, index = finish_render(
+            out["depth"].numpy()[..., 0],
+            out["vertex"].numpy(),
+            out["normal"].numpy(),
+            out["index"].numpy(),
+            out["interp_ratio"].numpy(),
+            self._flat("tsdf"),
+            np.float32(trunc * self.voxel_size),
+        )
         return ModelRender(depth=depth, vertex=vertex, normal=normal, element_index=index)
 
     def _prewarm(self, k: np.ndarray, width: int, height: int) -> None:
