@@ -20,6 +20,7 @@ import os
 import struct
 import time
 from collections.abc import Collection, Iterable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -642,25 +643,42 @@ class Replayer:
         lost = [f for f in self.replayed if f not in stamps]
         if lost:
             raise RecordingError(f"frame {lost[0]}: no recorded messages to replay it from")
-        for frame in self.replayed:
-            while pending is not None and pending[0] < frame:
-                pending = next(groups, None)
-            group = pending[2] if pending is not None and pending[0] == frame else {}
-            stamp = stamps[frame]
-            ctx = FrameContext(frame, stamp)
-            inputs = {t: group[t].message for t in fed if t in group}
-            result = pipeline.process(ctx, inputs)
-            outputs = result.outputs()
-            for topic in recorded:
-                if topic in outputs:
-                    writer.write(topic, frame, stamp, outputs[topic])
-            for topic, message in result.timing_messages().items():
-                writer.write(topic, frame, stamp, message)
-            if self._snapshot_due(frame):
-                for topic, message in pipeline.snapshot_messages(ctx).items():
-                    writer.write(topic, frame, stamp, message)
-            writer.end_frame()
-            summary.frames_replayed += 1
+        # As the recorder: a writer thread serialises, compresses and writes frame i while
+        # frame i + 1 is read and run (one frame in flight, frames in order; a writing error is
+        # raised here at the next frame or at the end).
+        writes = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inseg-replay-writer")
+        written: Future[None] | None = None
+        try:
+            for frame in self.replayed:
+                while pending is not None and pending[0] < frame:
+                    pending = next(groups, None)
+                group = pending[2] if pending is not None and pending[0] == frame else {}
+                stamp = stamps[frame]
+                ctx = FrameContext(frame, stamp)
+                inputs = {t: group[t].message for t in fed if t in group}
+                result = pipeline.process(ctx, inputs)
+                outputs = result.outputs()
+                batch = [(t, outputs[t]) for t in recorded if t in outputs]
+                batch += result.timing_messages().items()
+                if self._snapshot_due(frame):
+                    batch += pipeline.snapshot_messages(ctx).items()
+                if written is not None:
+                    written.result()
+                written = writes.submit(_write_frame, writer, frame, stamp, batch)
+                summary.frames_replayed += 1
+            if written is not None:
+                written.result()
+        finally:
+            writes.shutdown(wait=True)
+
+
+def _write_frame(
+    writer: RecordingWriter, frame: int, stamp: int, batch: Sequence[tuple[str, Any]]
+) -> None:
+    """Write one replayed frame's messages and end the frame (in the writer thread)."""
+    for topic, message in batch:
+        writer.write(topic, frame, stamp, message)
+    writer.end_frame()
 
 
 def replay(
