@@ -19,6 +19,7 @@ import hashlib
 import os
 import struct
 import time
+from collections import deque
 from collections.abc import Collection, Iterable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -544,8 +545,19 @@ class Replayer:
                 MANIFEST_METADATA, {"json": self._manifest(pipeline).model_dump_json()}
             )
             self._roll_forward(pipeline, summary)
-            self._copy(writer, summary)
-            self._replay_frames(pipeline, writer, summary)
+            # One writer thread does all the writing, in file order: first the copy of the
+            # untouched channels, then each replayed frame's messages; meanwhile the main thread
+            # reads and runs the frames (their writes wait in its queue, a bounded number).
+            writes = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inseg-replay-writer")
+            try:
+                copying = writes.submit(self._copy, writer, summary)
+                try:
+                    self._replay_frames(pipeline, writer, summary, writes, copying)
+                except RecordingError:
+                    copying.result()  # a damaged chunk the copy meets too: name it as the copy
+                    raise
+            finally:
+                writes.shutdown(wait=True, cancel_futures=True)
             pipeline.close()
             writer.add_metadata(
                 SUMMARY_METADATA,
@@ -631,9 +643,16 @@ class Replayer:
                 ) from None
 
     def _replay_frames(
-        self, pipeline: Pipeline, writer: RecordingWriter, summary: ReplaySummary
+        self,
+        pipeline: Pipeline,
+        writer: RecordingWriter,
+        summary: ReplaySummary,
+        writes: ThreadPoolExecutor,
+        copying: Future[None],
     ) -> None:
-        """Run the replayed stages on the replayed frames, fed (decoded) from the recording."""
+        """Run the replayed stages on the replayed frames, fed (decoded) from the recording;
+        their messages are written by ``writes`` (after ``copying``, the copy of the untouched
+        channels), at most ``_FRAMES_QUEUED`` frames behind; a writing error is raised here."""
         recorded = [c.topic for c in pipeline.recorded_channels()]
         stamps = dict(self.rec.frame_index)
         fed = self.plan.fed
@@ -643,33 +662,31 @@ class Replayer:
         lost = [f for f in self.replayed if f not in stamps]
         if lost:
             raise RecordingError(f"frame {lost[0]}: no recorded messages to replay it from")
-        # As the recorder: a writer thread serialises, compresses and writes frame i while
-        # frame i + 1 is read and run (one frame in flight, frames in order; a writing error is
-        # raised here at the next frame or at the end).
-        writes = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inseg-replay-writer")
-        written: Future[None] | None = None
-        try:
-            for frame in self.replayed:
-                while pending is not None and pending[0] < frame:
-                    pending = next(groups, None)
-                group = pending[2] if pending is not None and pending[0] == frame else {}
-                stamp = stamps[frame]
-                ctx = FrameContext(frame, stamp)
-                inputs = {t: group[t].message for t in fed if t in group}
-                result = pipeline.process(ctx, inputs)
-                outputs = result.outputs()
-                batch = [(t, outputs[t]) for t in recorded if t in outputs]
-                batch += result.timing_messages().items()
-                if self._snapshot_due(frame):
-                    batch += pipeline.snapshot_messages(ctx).items()
-                if written is not None:
-                    written.result()
-                written = writes.submit(_write_frame, writer, frame, stamp, batch)
-                summary.frames_replayed += 1
-            if written is not None:
-                written.result()
-        finally:
-            writes.shutdown(wait=True)
+        queued: deque[Future[None]] = deque([copying])
+        for frame in self.replayed:
+            while pending is not None and pending[0] < frame:
+                pending = next(groups, None)
+            group = pending[2] if pending is not None and pending[0] == frame else {}
+            stamp = stamps[frame]
+            ctx = FrameContext(frame, stamp)
+            inputs = {t: group[t].message for t in fed if t in group}
+            result = pipeline.process(ctx, inputs)
+            outputs = result.outputs()
+            batch = [(t, outputs[t]) for t in recorded if t in outputs]
+            batch += result.timing_messages().items()
+            if self._snapshot_due(frame):
+                batch += pipeline.snapshot_messages(ctx).items()
+            queued.append(writes.submit(_write_frame, writer, frame, stamp, batch))
+            while queued and (queued[0].done() or len(queued) > _FRAMES_QUEUED):
+                queued.popleft().result()
+            summary.frames_replayed += 1
+        while queued:
+            queued.popleft().result()
+
+
+#: Replayed frames whose messages may wait for the writer thread (their memory is bounded by
+#: this many frames' recorded outputs, e.g. ~25 MB at 320x240 from `cluster`).
+_FRAMES_QUEUED = 64
 
 
 def _write_frame(
