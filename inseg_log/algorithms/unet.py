@@ -225,11 +225,18 @@ class UNet(nn.Module):
             full = (height + pad_h, width + pad_w)
             logits = _upsample_to(logits, full)
             if not full_resolution_features:
-                return logits[..., :height, :width], features[
-                    ..., : -(-height // s), : -(-width // s)
-                ]
+                half = (-(-height // s), -(-width // s))
+                return _crop(logits, height, width), _crop(features, *half)
             features = _upsample_to(features, full)
-        return logits[..., :height, :width], features[..., :height, :width]
+        return _crop(logits, height, width), _crop(features, height, width)
+
+
+def _crop(x: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """``x[..., :height, :width]``, and ``x`` itself when that is all of it: an exported graph
+    then has no Slice (at 320x240 four of them copied 9 MB of outputs, ~2.5 ms a frame)."""
+    if x.shape[-2:] == (height, width):
+        return x
+    return x[..., :height, :width]
 
 
 def _upsample_to(x: torch.Tensor, size: torch.Size | tuple[int, int]) -> torch.Tensor:

@@ -51,7 +51,7 @@ from inseg_log.algorithms.unet import (
 RuntimeName = Literal["auto", "onnxruntime", "torch"]
 DeviceName = Literal["auto", "cpu", "cuda"]
 #: Bump when the exported graph changes (invalidates cached exports).
-EXPORT_VERSION = 1
+EXPORT_VERSION = 2
 #: Bump when the int8 quantization changes (its recipe or calibration frames).
 QUANT_VERSION = 1
 #: Synthetic training rooms and frames whose activations set the int8 ranges.
