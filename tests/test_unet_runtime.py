@@ -197,3 +197,17 @@ def test_int8_graph_agrees_with_fp32_and_is_cached_apart(tmp_path: Path) -> None
     assert fp32.exported[0] != int8.exported[0] and again.exported == int8.exported
     with pytest.raises(RuntimeError, match="int8"):
         load_runtime(BUILTIN_CHECKPOINT, "torch", "cpu", precision="int8")
+
+
+def test_class_argmax_is_numpy_argmax_over_classes() -> None:
+    from inseg_log.algorithms.unet import class_argmax
+
+    rng = np.random.default_rng(5)
+    probs = rng.random((13, 24, 32), dtype=np.float32)
+    probs[3, 0, 0] = probs[7, 0, 0] = 2.0  # a tie: the first class wins
+    probs[:, 1, 1] = 0.5  # all equal: class 0
+    probs[4, 2, 2] = np.nan  # NaN counts as the maximum
+    probs[2, 3, 3] = probs[9, 3, 3] = np.nan  # the first NaN
+    got = class_argmax(probs)
+    assert got.dtype == np.int64
+    np.testing.assert_array_equal(got, np.argmax(probs, axis=0))

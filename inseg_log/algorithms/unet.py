@@ -42,6 +42,7 @@ import warnings
 from pathlib import Path
 from typing import Any, Literal
 
+import numba
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -59,6 +60,28 @@ _IMAGENET_STD_255 = (0.229 * 255.0, 0.224 * 255.0, 0.225 * 255.0)
 GEOMETRY_CHANNELS = {"none": 0, "normal_depth": 4}
 #: Depth (m) is divided by this for the network input (indoor depth is 0.5-5 m).
 DEPTH_SCALE_M = 4.0
+
+
+@numba.njit(cache=True, nogil=True)
+def class_argmax(probs: np.ndarray) -> np.ndarray:
+    """``np.argmax(probs, axis=0)`` of (N, H, W) class scores, in one pass over channel planes
+    (numpy's strided reduction over axis 0 costs ~10x more): the first largest class, a NaN
+    counting as the largest, as numpy does. Returns (H, W) int64."""
+    n, h, w = probs.shape
+    out = np.zeros((h, w), np.int64)
+    best = probs[0].copy()
+    for k in range(1, n):
+        plane = probs[k]
+        for y in range(h):
+            for x in range(w):
+                b = best[y, x]
+                if b != b:  # NaN: already the maximum
+                    continue
+                v = plane[y, x]
+                if v > b or v != v:
+                    best[y, x] = v
+                    out[y, x] = k
+    return out
 
 
 def geometry_input(normal: np.ndarray, depth: np.ndarray, valid: np.ndarray) -> np.ndarray:

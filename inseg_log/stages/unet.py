@@ -18,7 +18,7 @@ import numpy as np
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from pydantic import Field
 
-from inseg_log.algorithms.unet import geometry_input
+from inseg_log.algorithms.unet import class_argmax, geometry_input
 from inseg_log.arrays import header, pack_array, pack_image
 from inseg_log.camera import COLOR, color_of
 from inseg_log.classes import CLASS_ID, TRAINED_CLASSES
@@ -150,7 +150,7 @@ class UNetStage(Stage):
         probs, features = self.network.predict(
             np.array(color_of(inputs)), self.config.full_resolution_features, geometry
         )
-        prediction = TRAINED_CLASS_IDS[np.argmax(probs, axis=0)]
+        prediction = TRAINED_CLASS_IDS[class_argmax(probs)]
         out: dict[str, Any] = {
             OUTPUTS: NetworkOutput(probs=probs, features=features),
             PREDICTION: pack_image(prediction, "8UC1", frame.stamp_ns),
