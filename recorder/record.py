@@ -190,7 +190,7 @@ class Recorder:
         self._since_capture = 0  # frames submitted since the last planned state capture
         self._submitted_at: dict[int, float] = {}  # frame index -> perf_counter at submission
         self._last_done: float | None = None  # perf_counter when the last frame was done
-        self._writes: ThreadPoolExecutor | None = None  # the writer thread, see _process
+        self._writes: ThreadPoolExecutor | None = None  # the writer thread, see _complete_oldest
         self._pending: Future[None] | None = None  # the last processed frame being written
         self._closed = False
         self._stop = threading.Event()
