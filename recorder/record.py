@@ -324,7 +324,7 @@ class Recorder:
         frame_ms: float,
     ) -> None:
         """Write one processed frame's recorded outputs and timings (``messages``) and its
-        snapshots, then its processed status (in the writer thread; see ``_process``)."""
+        snapshots, then its processed status (in the writer thread; see ``_complete_oldest``)."""
         if states is not None:
             messages = messages + list(self.pipeline.snapshot_messages(ctx, states).items())
         with self._lock:
