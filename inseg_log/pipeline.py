@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Collection, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import partial
@@ -55,6 +55,8 @@ class FrameResult:
 
     frame: FrameContext
     runs: dict[str, StageRun] = field(default_factory=dict)
+    #: stage name -> its state after this frame, when the frame was submitted to capture them
+    states: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
 
     def outputs(self) -> dict[str, Any]:
         merged: dict[str, Any] = {}
@@ -248,7 +250,7 @@ class Pipeline:
                 self._cond.wait()
             if job.failure is None:
                 self._jobs.pop(0)
-                result = FrameResult(job.frame)
+                result = FrameResult(job.frame, states=job.states)
                 for stage in self.stages:
                     result.runs[stage.name] = job.finished[stage.name]
                 return result
@@ -269,14 +271,20 @@ class Pipeline:
         return frames
 
     def stream(
-        self, frames: Iterable[tuple[FrameContext, Mapping[str, Any]]], depth: int | None = None
+        self,
+        frames: Iterable[tuple[FrameContext, Mapping[str, Any]]],
+        depth: int | None = None,
+        capture_states: Callable[[FrameContext], bool] | None = None,
     ) -> Iterator[FrameResult]:
         """Results of ``frames`` in order, ``depth`` frames in flight (default: the config's
-        ``recorder.frames_in_flight``); a stage's error is raised at its frame."""
+        ``recorder.frames_in_flight``); a stage's error is raised at its frame.
+        ``capture_states(frame)``: take the stateful stages' states after that frame
+        (``FrameResult.states``, e.g. for a snapshot)."""
         depth = max(1, depth or self.config.recorder.frames_in_flight)
         window: list[FrameJob] = []
         for frame, inputs in frames:
-            window.append(self.submit(frame, inputs))
+            capture = bool(capture_states and capture_states(frame))
+            window.append(self.submit(frame, inputs, capture))
             if len(window) >= depth:
                 yield self.result(window.pop(0))
         while window:

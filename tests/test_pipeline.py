@@ -168,3 +168,25 @@ def test_a_failed_frame_discards_the_frames_behind_it() -> None:
         assert pipeline.in_flight() == []  # frame 2 ran on state frame 1 changed: discarded
         with pytest.raises(RuntimeError, match="oldest frame in flight"):
             pipeline.result(jobs[2])
+
+
+def test_states_captured_with_frames_in_flight_are_those_after_their_frame() -> None:
+    """A state taken while later frames already run is the state after exactly its frame (the
+    frame-by-frame run's snapshot)."""
+    frames = list(TinySource(6))
+    items = [(FrameContext(f.index, f.timestamp_ns), frame_messages(f, "16UC1")) for f in frames]
+    expected = {}
+    with Pipeline(TEST_TABLE, make_config(("recorder.concurrent=false",))) as pipeline:
+        for ctx, inputs in items:
+            pipeline.process(ctx, inputs)
+            expected[ctx.index] = pipeline.stage("depthsum").snapshot()["total"].copy()
+    config = make_config(
+        ("recorder.workers=3", "recorder.frames_in_flight=3", "colormean.delay_s=0.01")
+    )
+    with Pipeline(TEST_TABLE, config) as pipeline:
+        results = list(pipeline.stream(items, capture_states=lambda ctx: ctx.index in (1, 4)))
+    captured = {r.frame.index: r.states for r in results if r.states}
+    assert sorted(captured) == [1, 4]
+    for index, states in captured.items():
+        np.testing.assert_array_equal(states["depthsum"]["total"], expected[index])
+    assert not np.array_equal(expected[1], expected[4])
