@@ -1258,6 +1258,18 @@ def _drop_zeros(indptr, indices, data):
     return out_ptr, out_idx[:pos].copy(), out_val[:pos].copy()
 
 
+@numba.njit(cache=True, nogil=True)
+def _take_ids(olds: np.ndarray, news: np.ndarray, cluster_id: np.ndarray) -> None:
+    """Greedy matching in the given pair order: new cluster ``news[p]`` takes the previous id
+    ``olds[p]`` unless either is already matched (``cluster_id`` 0 = unmatched; in place)."""
+    used = np.zeros(olds.max() + 1 if olds.size else 1, dtype=np.bool_)
+    for p in range(olds.shape[0]):
+        old, new = olds[p], news[p]
+        if cluster_id[new] == 0 and not used[old]:
+            cluster_id[new] = old
+            used[old] = True
+
+
 class ClusterTracker:
     """Keeps cluster ids stable from frame to frame (ids start at 1; 0 means "no cluster").
 
@@ -1301,16 +1313,12 @@ class ClusterTracker:
             )
             pairs = np.stack([keys // n_clusters, keys % n_clusters], axis=1)
             order = np.lexsort((pairs[:, 1], pairs[:, 0], -overlap))
-            used_old: set[int] = set()
-            for old, new in pairs[order]:
-                if cluster_id[new] == 0 and int(old) not in used_old:
-                    cluster_id[new] = old
-                    used_old.add(int(old))
+            _take_ids(pairs[order, 0], pairs[order, 1], cluster_id)
         present = np.zeros(n_clusters, dtype=bool)
         present[assignment] = True
-        for c in np.flatnonzero((cluster_id == 0) & present):
-            cluster_id[c] = self._next_id
-            self._next_id += 1
+        fresh = np.flatnonzero((cluster_id == 0) & present)  # in order of their index
+        cluster_id[fresh] = self._next_id + np.arange(fresh.size)
+        self._next_id += int(fresh.size)
         ids = cluster_id[assignment]
         self._labels, self._ids = labels.copy(), ids.copy()
         return ids

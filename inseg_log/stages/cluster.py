@@ -58,7 +58,7 @@ class ClusterStage(Stage):
             labels=labels,
         )
         ids = self.tracker.update(labels, result.assignment)
-        image = cluster_image(unpack_image(inputs[RENDERED]).astype(np.int64), labels, ids)
+        image = cluster_image(unpack_image(inputs[RENDERED]), labels, ids)  # uint16 R
         return {
             ASSIGNMENTS: ClusterAssignments(
                 header=header(frame.index, frame.stamp_ns),
