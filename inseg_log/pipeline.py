@@ -12,10 +12,11 @@ frame-by-frame run.
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import threading
 import time
 from collections.abc import Callable, Collection, Iterable, Iterator, Mapping, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Any
@@ -93,10 +94,59 @@ class FrameJob:
     frame: FrameContext
     available: dict[str, Any]
     capture_states: bool = False
+    serial: int = 0  # submission order (the workers' priority)
     finished: dict[str, StageRun] = field(default_factory=dict)
     started: set[str] = field(default_factory=set)
     states: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
     failure: BaseException | None = None
+
+
+class StageWorkers:
+    """Worker threads that run the most urgent ready stage first: the oldest frame's, then in
+    table order. (A first-in first-out pool lets the next frame's network, SLAM and SLIC hold
+    every worker while this frame's label map, GOOD, features and clustering wait in line.)
+
+    Args:
+        count: threads.
+    """
+
+    def __init__(self, count: int) -> None:
+        self._heap: list[tuple[tuple[int, int], int, Callable[[], None]]] = []
+        self._cv = threading.Condition()
+        self._closed = False
+        self._order = itertools.count()
+        self._threads = [
+            threading.Thread(target=self._loop, name=f"inseg-stage-{i}", daemon=True)
+            for i in range(count)
+        ]
+        for thread in self._threads:
+            thread.start()
+
+    def submit(self, priority: tuple[int, int], task: Callable[[], None]) -> None:
+        """Queue ``task`` (it must not raise); lower ``priority`` runs first."""
+        with self._cv:
+            if self._closed:
+                raise RuntimeError("the stage workers are shut down")
+            heapq.heappush(self._heap, (priority, next(self._order), task))
+            self._cv.notify()
+
+    def _loop(self) -> None:
+        while True:
+            with self._cv:
+                while not self._heap and not self._closed:
+                    self._cv.wait()
+                if not self._heap:
+                    return
+                _, _, task = heapq.heappop(self._heap)
+            task()
+
+    def shutdown(self) -> None:
+        """Run what is queued, then stop the threads."""
+        with self._cv:
+            self._closed = True
+            self._cv.notify_all()
+        for thread in self._threads:
+            thread.join()
 
 
 def stage_state(stage: Stage) -> dict[str, np.ndarray]:
@@ -169,10 +219,12 @@ class Pipeline:
                 if t in self._producer and self._producer[t].name in self._by_name
             }
         workers = config.recorder.workers if config.recorder.concurrent else 1
-        self._executor = ThreadPoolExecutor(max_workers=workers) if workers > 1 else None
+        self._executor = StageWorkers(workers) if workers > 1 else None
         self._cond = threading.Condition()  # guards the frames in flight (re-entrant lock)
         self._jobs: list[FrameJob] = []  # in flight, oldest first
         self._running = 0  # stage runs handed to the workers and not done
+        self._serials = itertools.count()
+        self._order = {stage.name: i for i, stage in enumerate(self.stages)}
 
     @staticmethod
     def _all_inputs(stage: Stage | type[Stage]) -> tuple[str, ...]:
@@ -222,7 +274,7 @@ class Pipeline:
             raise RecordingError(
                 f"frame {frame.index}: missing input channels {', '.join(missing)}"
             )
-        job = FrameJob(frame, available, capture_states)
+        job = FrameJob(frame, available, capture_states, serial=next(self._serials))
         with self._cond:
             self._jobs.append(job)
             if self._executor is None:
@@ -328,27 +380,33 @@ class Pipeline:
                 if any(name not in prior.finished for prior in earlier):
                     continue
                 view = self._view(stage, job.available)
-                future = self._executor.submit(self._run_job_stage, job, stage, view)
+                self._executor.submit(
+                    (job.serial, self._order[name]), partial(self._run_job_stage, job, stage, view)
+                )
                 job.started.add(name)
                 self._running += 1
-                future.add_done_callback(partial(self._on_done, job, stage))
 
-    def _run_job_stage(self, job: FrameJob, stage: Stage, view: dict[str, Any]) -> StageRun:
-        run = self._run_stage(stage, job.frame, view)
-        if job.capture_states and stage.stateful:  # before this stage can start the next frame
-            job.states[stage.name] = stage_state(stage)
-        return run
+    def _run_job_stage(self, job: FrameJob, stage: Stage, view: dict[str, Any]) -> None:
+        """Run one stage on one frame (in a worker), then record it (``_on_done``)."""
+        run, error = None, None
+        try:
+            run = self._run_stage(stage, job.frame, view)
+            if job.capture_states and stage.stateful:  # before it can start the next frame
+                job.states[stage.name] = stage_state(stage)
+        except BaseException as exc:
+            error = exc
+        self._on_done(job, stage, run, error)
 
-    def _on_done(self, job: FrameJob, stage: Stage, future: Future[StageRun]) -> None:
+    def _on_done(
+        self, job: FrameJob, stage: Stage, run: StageRun | None, error: BaseException | None
+    ) -> None:
         """A stage run ended (in its worker): record it and start what it made ready."""
         with self._cond:
             try:
                 self._running -= 1
-                error = future.exception()
-                if error is not None:
-                    job.failure = job.failure or error
+                if error is not None or run is None:
+                    job.failure = job.failure or error or RuntimeError("no result")
                 else:
-                    run = future.result()
                     job.finished[stage.name] = run
                     job.available.update(run.outputs)
                 self._schedule()
@@ -402,7 +460,7 @@ class Pipeline:
                 stage.close()
         finally:
             if self._executor is not None:
-                self._executor.shutdown(wait=True)
+                self._executor.shutdown()
                 self._executor = None
 
     def __enter__(self) -> Pipeline:

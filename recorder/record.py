@@ -490,14 +490,27 @@ class Recorder:
 
     def _run_offline(self) -> None:
         depth = self.config.recorder.frames_in_flight
-        for frame in _prefetched(self.source, depth=2):
-            if self._stop.is_set():
-                break
-            self._submit(*self._write_raw(frame))
-            while len(self._queue) >= depth:
+        frames = _prefetched(self.source, depth=2)
+        source_error: Exception | None = None
+        try:
+            while not self._stop.is_set():
+                try:
+                    raw = self._write_raw(next(frames))
+                except StopIteration:
+                    break
+                except Exception as exc:  # a frame the source cannot give: keep those before it
+                    source_error = exc
+                    break
+                self._submit(*raw)
+                while len(self._queue) >= depth:
+                    self._deliver(*self._complete_oldest())
+            # the source ended, failed or a stop was asked: finish the frames running
+            while self._queue:
                 self._deliver(*self._complete_oldest())
-        while self._queue:  # the source ended or a stop was asked: finish the frames running
-            self._deliver(*self._complete_oldest())
+        finally:
+            frames.close()
+        if source_error is not None:
+            raise source_error
 
     def _deliver(
         self, ctx: FrameContext, inputs: dict[str, Any], result: FrameResult | None

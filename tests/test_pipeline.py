@@ -51,7 +51,7 @@ def test_independent_stages_run_in_parallel_threads() -> None:
     DepthSum.threads.clear()
     _run(make_config(("recorder.workers=2", "colormean.delay_s=0.02")), frames=3)
     assert DepthSum.threads
-    assert all(name.startswith("ThreadPoolExecutor") for name in DepthSum.threads)
+    assert all(name.startswith("inseg-stage-") for name in DepthSum.threads)
 
 
 def test_snapshot_restore_continues_bit_for_bit() -> None:
