@@ -36,6 +36,7 @@ TABLE3_COMPONENTS: dict[str, tuple[str, float | None]] = {
     "segmap": ("Building 3D segmentation map * (label map update)", None),
     "unet": ("Deep feature extraction **", 35.9),
     "entropy": ("Entropy computation", 2.3),
+    "pool": ("Feature/Entropy update (per-segment sums of the frame)", None),
     "good": ("Geometric feature extraction", 8.2),
     "features": ("Feature/Entropy update", 33.4),
     "cluster": ("3D segment clustering", 13.4),
