@@ -101,13 +101,15 @@ def intrinsics_of(message: CameraCalibration) -> Intrinsics:
 
 
 def encode_depth(depth_m: np.ndarray, encoding: str, stamp_ns: int) -> RawImage:
-    """Depth in metres -> RawImage; 16UC1 rounds to millimetres (0 stays 0 = missing)."""
-    depth_m = np.nan_to_num(np.asarray(depth_m, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)
-    depth_m[depth_m < 0] = 0.0
+    """Depth in metres -> RawImage; 16UC1 rounds to millimetres (0 stays 0 = missing). NaN,
+    infinite, negative and (16UC1) out-of-range depths become 0."""
+    depth_m = np.asarray(depth_m, dtype=np.float32)
     if encoding == "16UC1":
-        mm = np.rint(depth_m * 1000.0)
-        mm[mm > 0xFFFF] = 0
-        return pack_image(mm.astype(np.uint16), "16UC1", stamp_ns)
+        mm = np.rint(depth_m * np.float32(1000.0))  # NaN compares false below: 0
+        keep = (mm > 0) & (mm <= 0xFFFF)
+        return pack_image(np.where(keep, mm, 0).astype(np.uint16), "16UC1", stamp_ns)
+    depth_m = np.nan_to_num(depth_m, nan=0.0, posinf=0.0, neginf=0.0)
+    depth_m[depth_m < 0] = 0.0
     return pack_image(depth_m, "32FC1", stamp_ns)
 
 
