@@ -71,10 +71,12 @@ class RecorderConfig(StrictModel):
         description="threads for concurrent stages (3 on 2 cores: the U-Net starts at once)",
     )
     threads: int = Field(
-        2,
+        1,
         ge=1,
         le=256,
-        description="OpenCV / BLAS / torch thread pools (fixed for repeatable runs)",
+        description="OpenCV / BLAS / torch thread pools (fixed for repeatable runs; 1: the "
+        "stages already run in parallel, and pools on 320x240 images cost more CPU than they "
+        "save)",
     )
     frames_in_flight: int = Field(
         2,
