@@ -259,10 +259,12 @@ class LabelledTsdfMap:
         active = hm.active_buf_indices().to(o3c.int64).numpy()
         keys = hm.key_tensor().numpy()[active]
         order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
+        rows = active[order]  # one gather per attribute (a snapshot of a grown map is ~40 MB)
         out = {"keys": np.ascontiguousarray(keys[order])}
         for name in _ATTRS:
-            vals = self.grid.attribute(name).numpy()[active][order][..., 0]
-            out[name] = np.ascontiguousarray(vals)
+            values = self.grid.attribute(name).numpy()
+            flat = np.take(values.reshape(values.shape[0], -1), rows, axis=0)  # 3x fancy indexing
+            out[name] = flat.reshape((len(rows), *values.shape[1:-1]))
         out["n_observed"] = np.array(self.n_observed, np.int64)
         return out
 
