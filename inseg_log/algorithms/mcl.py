@@ -1220,13 +1220,8 @@ def _transposed_with_diagonal(rows, cols, values, n):
     data = np.empty(indptr[n])
     e = 0
     for i in range(n):  # source rows ascending, so every output row's columns ascend
-        while e < rows.shape[0] and rows[e] == i and cols[e] < i:
-            if values[e] != 0.0:
-                j = cols[e]
-                indices[fill[j]] = i
-                data[fill[j]] = values[e]
-                fill[j] += 1
-            e += 1
+        # output row i holds column i now: its entries from source rows < i are placed, those
+        # from rows > i come later (source row i itself only fills other output rows)
         indices[fill[i]] = i
         data[fill[i]] = 1.0
         fill[i] += 1
