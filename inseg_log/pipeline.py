@@ -56,8 +56,6 @@ class FrameResult:
 
     frame: FrameContext
     runs: dict[str, StageRun] = field(default_factory=dict)
-    #: stage name -> its state after this frame, when the frame was submitted to capture them
-    states: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
 
     def outputs(self) -> dict[str, Any]:
         merged: dict[str, Any] = {}
@@ -302,41 +300,33 @@ class Pipeline:
                 self._cond.wait()
             if job.failure is None:
                 self._jobs.pop(0)
-                result = FrameResult(job.frame, states=job.states)
+                result = FrameResult(job.frame)
                 for stage in self.stages:
                     result.runs[stage.name] = job.finished[stage.name]
                 return result
             self._jobs.clear()
         raise job.failure
 
-    def abandon(self) -> list[FrameContext]:
-        """Stop starting stages, wait for the running ones and discard every frame in flight;
-        returns their frames (an interrupted or failed recording marks them skipped)."""
+    def abandon(self) -> None:
+        """Stop starting stages, wait for the running ones and discard every frame in flight
+        (an interrupted or failed recording; the recorder marks those frames skipped)."""
         with self._cond:
             stop = RuntimeError("abandoned")
             for job in self._jobs:
                 job.failure = job.failure or stop
             while self._running:
                 self._cond.wait()
-            frames = [job.frame for job in self._jobs]
             self._jobs.clear()
-        return frames
 
     def stream(
-        self,
-        frames: Iterable[tuple[FrameContext, Mapping[str, Any]]],
-        depth: int | None = None,
-        capture_states: Callable[[FrameContext], bool] | None = None,
+        self, frames: Iterable[tuple[FrameContext, Mapping[str, Any]]], depth: int | None = None
     ) -> Iterator[FrameResult]:
         """Results of ``frames`` in order, ``depth`` frames in flight (default: the config's
-        ``recorder.frames_in_flight``); a stage's error is raised at its frame.
-        ``capture_states(frame)``: take the stateful stages' states after that frame
-        (``FrameResult.states``, e.g. for a snapshot)."""
+        ``recorder.frames_in_flight``); a stage's error is raised at its frame."""
         depth = max(1, depth or self.config.recorder.frames_in_flight)
         window: list[FrameJob] = []
         for frame, inputs in frames:
-            capture = bool(capture_states and capture_states(frame))
-            window.append(self.submit(frame, inputs, capture))
+            window.append(self.submit(frame, inputs))
             if len(window) >= depth:
                 yield self.result(window.pop(0))
         while window:

@@ -184,8 +184,10 @@ def test_states_captured_with_frames_in_flight_are_those_after_their_frame() -> 
         ("recorder.workers=3", "recorder.frames_in_flight=3", "colormean.delay_s=0.01")
     )
     with Pipeline(TEST_TABLE, config) as pipeline:
-        results = list(pipeline.stream(items, capture_states=lambda ctx: ctx.index in (1, 4)))
-    captured = {r.frame.index: r.states for r in results if r.states}
+        jobs = [pipeline.submit(ctx, inputs, ctx.index in (1, 4)) for ctx, inputs in items]
+        for job in jobs:
+            pipeline.result(job)
+    captured = {job.frame.index: job.states for job in jobs if job.states}
     assert sorted(captured) == [1, 4]
     for index, states in captured.items():
         np.testing.assert_array_equal(states["depthsum"]["total"], expected[index])
