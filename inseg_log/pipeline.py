@@ -97,6 +97,8 @@ class FrameJob:
     started: set[str] = field(default_factory=set)
     states: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
     failure: BaseException | None = None
+    preparing: set[str] = field(default_factory=set)  # prepare-ahead tasks submitted
+    prepared: dict[str, tuple[Any, float, float]] = field(default_factory=dict)  # value, ms
 
 
 class StageWorkers:
@@ -147,6 +149,28 @@ class StageWorkers:
             thread.join()
 
 
+#: ``FrameJob.prepared`` value of a prepare that failed (the step runs without it).
+_UNPREPARED = object()
+
+
+def has_prepare(stage: Stage) -> bool:
+    """Whether ``stage`` splits its step into a pure part and the rest (optional protocol):
+
+    - ``prepare(frame, inputs)`` returns a value computed from this frame's inputs alone (no
+      state the stage's steps change; it may keep a derived cache that cannot change a result),
+      safe to call from any thread, concurrently with the stage's steps of other frames and
+      other ``prepare`` calls;
+    - ``step_prepared(frame, inputs, value)`` returns exactly what ``step(frame, inputs)``
+      returns.
+
+    A pipeline built with ``prepare_ahead`` runs ``prepare`` for the frames in flight as soon
+    as their inputs are ready, then the steps in frame order (replays: the pure clustering of
+    the next frames runs beside this frame's tracker)."""
+    return callable(getattr(stage, "prepare", None)) and callable(
+        getattr(stage, "step_prepared", None)
+    )
+
+
 def stage_state(stage: Stage) -> dict[str, np.ndarray]:
     """``stage``'s state now, as arrays the stage will not modify (views into live state are
     copied; the shipped stages already return copies, as replay snapshots need)."""
@@ -188,6 +212,9 @@ class Pipeline:
         run: shared run context; built from ``config`` when omitted.
         only: names of the stages to instantiate (default: all). Inputs of these stages that no
             included stage produces must be supplied to ``process`` (from a source or a recording).
+        prepare_ahead: run the pure part of stages that have one (``Stage.prepare``, see
+            :func:`has_prepare`) for a frame as soon as its inputs are ready, without waiting
+            for the stage's earlier frames (replays; a recording's cores are busy anyway).
     """
 
     def __init__(
@@ -196,6 +223,7 @@ class Pipeline:
         config: Any,
         run: RunContext | None = None,
         only: Collection[str] | None = None,
+        prepare_ahead: bool = False,
     ) -> None:
         from inseg_log.determinism import configure_threads
 
@@ -218,6 +246,11 @@ class Pipeline:
             }
         workers = config.recorder.workers if config.recorder.concurrent else 1
         self._executor = StageWorkers(workers) if workers > 1 else None
+        self._ahead = (
+            {s.name for s in self.stages if has_prepare(s)}
+            if prepare_ahead and self._executor is not None
+            else set()
+        )
         self._cond = threading.Condition()  # guards the frames in flight (re-entrant lock)
         self._jobs: list[FrameJob] = []  # in flight, oldest first
         self._running = 0  # stage runs handed to the workers and not done
@@ -367,6 +400,15 @@ class Pipeline:
                 name = stage.name
                 if name in job.started or not self._deps[name] <= job.finished.keys():
                     continue
+                if name in self._ahead and name not in job.prepared:
+                    if name not in job.preparing:  # its pure part: no wait for earlier frames
+                        self._executor.submit(
+                            (job.serial, self._order[name]),
+                            partial(self._prepare, job, stage, self._view(stage, job.available)),
+                        )
+                        job.preparing.add(name)
+                        self._running += 1
+                    continue
                 if any(name not in prior.finished for prior in earlier):
                     continue
                 view = self._view(stage, job.available)
@@ -376,11 +418,36 @@ class Pipeline:
                 job.started.add(name)
                 self._running += 1
 
+    def _prepare(self, job: FrameJob, stage: Stage, view: dict[str, Any]) -> None:
+        """Run ``stage.prepare`` on one frame (in a worker) and keep its result for the step.
+        An error is not the frame's: the step then runs without it and meets the error itself
+        (a skipped frame is named by the step, as without preparing)."""
+        wall0, cpu0 = time.perf_counter(), time.thread_time()
+        try:
+            value: Any = stage.prepare(job.frame, view)  # type: ignore[attr-defined]
+        except Exception:
+            value = _UNPREPARED
+        cpu_ms = (time.thread_time() - cpu0) * 1e3
+        wall_ms = (time.perf_counter() - wall0) * 1e3
+        with self._cond:
+            try:
+                self._running -= 1
+                job.prepared[stage.name] = (value, wall_ms, cpu_ms)
+                self._schedule()
+            except BaseException as exc:  # e.g. workers shut down: fail the frame, never hang
+                job.failure = job.failure or exc
+            finally:
+                self._cond.notify_all()
+
     def _run_job_stage(self, job: FrameJob, stage: Stage, view: dict[str, Any]) -> None:
         """Run one stage on one frame (in a worker), then record it (``_on_done``)."""
         run, error = None, None
         try:
-            run = self._run_stage(stage, job.frame, view)
+            prepared = job.prepared.pop(stage.name, None)
+            if prepared is None:
+                run = self._run_stage(stage, job.frame, view)
+            else:
+                run = self._run_stage(stage, job.frame, view, prepared)
             if job.capture_states and stage.stateful:  # before it can start the next frame
                 job.states[stage.name] = stage_state(stage)
         except BaseException as exc:
@@ -412,14 +479,27 @@ class Pipeline:
                 view[topic] = available[topic]
         return view
 
-    def _run_stage(self, stage: Stage, frame: FrameContext, view: Mapping[str, Any]) -> StageRun:
+    def _run_stage(
+        self,
+        stage: Stage,
+        frame: FrameContext,
+        view: Mapping[str, Any],
+        prepared: tuple[Any, float, float] | None = None,
+    ) -> StageRun:
+        """One step; with ``prepared`` (``Stage.prepare``'s value and its wall and CPU ms,
+        counted in the stage's time) the stage finishes from it (``Stage.step_prepared``)."""
         wall0, cpu0 = time.perf_counter(), time.thread_time()
         try:
-            outputs = stage.step(frame, view)
+            if prepared is not None and prepared[0] is not _UNPREPARED:
+                outputs = stage.step_prepared(frame, view, prepared[0])  # type: ignore[attr-defined]
+            else:
+                outputs = stage.step(frame, view)
         except ValueError as exc:  # a frame this stage cannot process (no depth, no segments)
             raise FrameSkipped(stage.name, str(exc).splitlines()[0] if str(exc) else "") from exc
         cpu_ms = (time.thread_time() - cpu0) * 1e3
         wall_ms = (time.perf_counter() - wall0) * 1e3
+        if prepared is not None:
+            wall_ms, cpu_ms = wall_ms + prepared[1], cpu_ms + prepared[2]
         declared = {c.topic for c in stage.outputs}
         unknown = set(outputs) - declared
         if unknown:

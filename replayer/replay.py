@@ -50,6 +50,7 @@ from inseg_log.manifest import (
 from inseg_log.mcap_chunks import ChunkFile
 from inseg_log.pipeline import (
     PIPELINE_FRAME,
+    FrameJob,
     Pipeline,
     pipeline_channels,
     producers,
@@ -526,7 +527,13 @@ class Replayer:
         """Write the replayed recording; the input is only read."""
         t0 = time.perf_counter()
         summary = ReplaySummary(path=self.output, plan=self.plan)
-        pipeline = Pipeline(self.table, self.config, run=self.run_context, only=self.plan.stages)
+        pipeline = Pipeline(
+            self.table,
+            self.config,
+            run=self.run_context,
+            only=self.plan.stages,
+            prepare_ahead=True,
+        )
         writer: RecordingWriter | None = None
         gc.freeze()  # as the recorder: no full collection over the long-lived heap mid-replay
         try:
@@ -663,25 +670,46 @@ class Replayer:
         if lost:
             raise RecordingError(f"frame {lost[0]}: no recorded messages to replay it from")
         queued: deque[Future[None]] = deque([copying])
+        in_flight: deque[FrameJob] = deque()
+        depth = replay_depth(self.config)
+
+        def finish(job: FrameJob) -> None:
+            result = pipeline.result(job)
+            ctx = job.frame
+            outputs = result.outputs()
+            batch = [(t, outputs[t]) for t in recorded if t in outputs]
+            batch += result.timing_messages().items()
+            if job.capture_states:  # the states after exactly this frame
+                batch += pipeline.snapshot_messages(ctx, job.states).items()
+            queued.append(writes.submit(_write_frame, writer, ctx.index, ctx.stamp_ns, batch))
+            while queued and (queued[0].done() or len(queued) > _FRAMES_QUEUED):
+                queued.popleft().result()
+            summary.frames_replayed += 1
+
         for frame in self.replayed:
             while pending is not None and pending[0] < frame:
                 pending = next(groups, None)
             group = pending[2] if pending is not None and pending[0] == frame else {}
-            stamp = stamps[frame]
-            ctx = FrameContext(frame, stamp)
+            ctx = FrameContext(frame, stamps[frame])
             inputs = {t: group[t].message for t in fed if t in group}
-            result = pipeline.process(ctx, inputs)
-            outputs = result.outputs()
-            batch = [(t, outputs[t]) for t in recorded if t in outputs]
-            batch += result.timing_messages().items()
-            if self._snapshot_due(frame):
-                batch += pipeline.snapshot_messages(ctx).items()
-            queued.append(writes.submit(_write_frame, writer, frame, stamp, batch))
-            while queued and (queued[0].done() or len(queued) > _FRAMES_QUEUED):
-                queued.popleft().result()
-            summary.frames_replayed += 1
+            # Frames overlap as in a recording (every stage still sees them in order); the next
+            # frames' inputs are read and their stages' pure parts run meanwhile.
+            in_flight.append(pipeline.submit(ctx, inputs, capture_states=self._snapshot_due(frame)))
+            if len(in_flight) >= depth:
+                finish(in_flight.popleft())
+        while in_flight:
+            finish(in_flight.popleft())
         while queued:
             queued.popleft().result()
+
+
+def replay_depth(config: Any) -> int:
+    """Frames a replay keeps in flight: the recording's ``recorder.frames_in_flight``, and at
+    least one per stage worker so that the workers can prepare the next frames (a replay's
+    stages are cheap, its frames many)."""
+    rec = config.recorder
+    workers = rec.workers if rec.concurrent else 1
+    return max(1, rec.frames_in_flight, workers)
 
 
 #: Replayed frames whose messages may wait for the writer thread (their memory is bounded by

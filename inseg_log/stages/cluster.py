@@ -3,6 +3,7 @@ eq. 11; cluster ids kept stable from frame to frame."""
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Mapping
 from typing import Any
 
@@ -13,6 +14,7 @@ from inseg_log.algorithms.mcl import (
     ClusterTracker,
     DistanceCache,
     MclConfig,
+    MclResult,
     cluster_image,
     cluster_segments,
 )
@@ -42,21 +44,42 @@ class ClusterStage(Stage):
     def __init__(self, config: MclConfig, run: Any) -> None:
         super().__init__(config, run)
         self.tracker = ClusterTracker()
-        self.distances = DistanceCache()  # derived: rows of unchanged segments are reused
+        # Derived: rows of unchanged segments are reused. One cache per concurrent ``prepare``
+        # (any cache gives the same distances bit for bit; the last frame's saves the most).
+        self._caches: list[DistanceCache] = [DistanceCache()]
+        self._lock = threading.Lock()
 
-    def step(self, frame: FrameContext, inputs: Mapping[str, Any]) -> dict[str, Any]:
+    def prepare(self, frame: FrameContext, inputs: Mapping[str, Any]) -> MclResult:
+        """The pure part of the step: distances, graph and Markov clustering of this frame's
+        features (no tracker state; may run for several frames at once, see
+        ``inseg_log.pipeline.has_prepare``)."""
         features = inputs[SEGMENTS]
         labels = unpack_array(features.labels).astype(np.int64)
         shape = unpack_array(features.shape) if features.HasField("shape") else None
-        result = cluster_segments(
-            unpack_array(features.cnn),
-            unpack_array(features.geo),
-            unpack_array(features.entropy),
-            self.config,
-            shape if shape is not None and shape.shape[0] == labels.size else None,
-            cache=self.distances,
-            labels=labels,
-        )
+        with self._lock:
+            cache = self._caches.pop() if self._caches else DistanceCache()
+        try:
+            return cluster_segments(
+                unpack_array(features.cnn),
+                unpack_array(features.geo),
+                unpack_array(features.entropy),
+                self.config,
+                shape if shape is not None and shape.shape[0] == labels.size else None,
+                cache=cache,
+                labels=labels,
+            )
+        finally:
+            with self._lock:
+                self._caches.append(cache)
+
+    def step(self, frame: FrameContext, inputs: Mapping[str, Any]) -> dict[str, Any]:
+        return self.step_prepared(frame, inputs, self.prepare(frame, inputs))
+
+    def step_prepared(
+        self, frame: FrameContext, inputs: Mapping[str, Any], result: MclResult
+    ) -> dict[str, Any]:
+        """The step from :meth:`prepare`'s result: stable ids (the state), image, messages."""
+        labels = unpack_array(inputs[SEGMENTS].labels).astype(np.int64)
         ids = self.tracker.update(labels, result.assignment)
         image = cluster_image(unpack_image(inputs[RENDERED]), labels, ids)  # uint16 R
         return {
@@ -77,4 +100,5 @@ class ClusterStage(Stage):
 
     def restore(self, state: Mapping[str, np.ndarray]) -> None:
         self.tracker.restore(dict(state))
-        self.distances = DistanceCache()
+        with self._lock:
+            self._caches = [DistanceCache()]
