@@ -213,6 +213,13 @@ class RecordingWriter:
             self.flush()
             self._last_flush = now
 
+    def sync(self) -> None:
+        """Write the bytes handed to the OS so far to the disk (a replay after its chunk copy,
+        in its writer thread, so that ``finish``'s fsync has only the rest to wait for)."""
+        with self._guard():
+            self._file.flush()
+            os.fsync(self._file.fileno())
+
     def flush(self) -> None:
         """Close the current chunk and hand the bytes to the OS."""
         with self._guard():

@@ -648,6 +648,7 @@ class Replayer:
                 raise RecordingError(
                     f"{self.input}: corrupt data ({type(exc).__name__}: {exc})"
                 ) from None
+        writer.sync()  # the copied bytes go to the disk while the frames run
 
     def _replay_frames(
         self,

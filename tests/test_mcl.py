@@ -8,6 +8,7 @@ from inseg_log.algorithms.mcl import (
     ClusterTracker,
     MclConfig,
     cluster_image,
+    cluster_image_u16,
     cluster_segments,
     entropy_weights,
     markov_cluster,
@@ -171,6 +172,19 @@ def test_cluster_image() -> None:
     out = cluster_image(rendered, labels=np.array([3, 5, 9]), cluster_ids=np.array([2, 4, 1]))
     assert out.dtype == np.int32
     np.testing.assert_array_equal(out, [[0, 2, 2], [4, 0, 0]])  # 7 is unmapped -> 0
+
+
+def test_cluster_image_u16() -> None:
+    rendered = np.array([[0, 3, 3], [5, 7, 0], [65535, 9, 3]], dtype=np.uint16)
+    labels, ids = np.array([3, 5, 9, 65535]), np.array([2, 65535, 1, 7])
+    out = cluster_image_u16(rendered, labels, ids)
+    assert out.dtype == np.uint16
+    # by hand; 7 is unmapped -> 0
+    np.testing.assert_array_equal(out, [[0, 2, 2], [65535, 0, 0], [7, 1, 2]])
+    with pytest.raises(ValueError, match="16UC1"):
+        cluster_image_u16(rendered, labels, np.array([2, 65536, 1, 7]))
+    with pytest.raises(ValueError, match="uint16"):
+        cluster_image_u16(rendered.astype(np.int32), labels, ids)
 
 
 def test_bad_input_raises() -> None:

@@ -1361,3 +1361,44 @@ def cluster_image(rendered: np.ndarray, labels: np.ndarray, cluster_ids: np.ndar
     lut[labels] = cluster_ids
     lut[0] = 0
     return lut[r]
+
+
+@numba.njit(cache=True, nogil=True)
+def _gather_u16(lut: np.ndarray, image: np.ndarray) -> np.ndarray:
+    """out[y, x] = lut[image[y, x]] for a (H, W) uint16 image and a uint16 lut."""
+    out = np.empty(image.shape, dtype=np.uint16)
+    flat, src = out.reshape(-1), image.reshape(-1)
+    for p in range(src.shape[0]):
+        flat[p] = lut[src[p]]
+    return out
+
+
+def cluster_image_u16(
+    rendered: np.ndarray, labels: np.ndarray, cluster_ids: np.ndarray
+) -> np.ndarray:
+    """:func:`cluster_image` of a uint16 rendered image as the uint16 image a 16UC1 message
+    holds (one pass, no int32 intermediate); ValueError when an id exceeds 65535.
+
+    Args:
+        rendered: (H, W) uint16 segment labels, 0 = none.
+        labels: (L,) int segment labels of the mapping.
+        cluster_ids: (L,) int cluster id of each label (>= 0).
+
+    Returns:
+        (H, W) uint16 cluster ids; 0 where the pixel has no label or its label is not mapped.
+    """
+    r = np.asarray(rendered)
+    labels = np.asarray(labels, dtype=np.int64)
+    cluster_ids = np.asarray(cluster_ids)
+    if r.ndim != 2 or r.dtype != np.uint16:
+        raise ValueError(f"rendered must be a 2-D uint16 image, got {r.dtype} {r.shape}")
+    if labels.shape != cluster_ids.shape or labels.ndim != 1:
+        raise ValueError("labels and cluster_ids must be equal-length 1-D arrays")
+    if labels.size and (labels.min() < 0 or cluster_ids.min() < 0):
+        raise ValueError("labels and cluster ids must be >= 0")
+    if cluster_ids.size and cluster_ids.max() > 0xFFFF:
+        raise ValueError("cluster ids do not fit 16UC1")
+    lut = np.zeros(max(0x10000, int(labels.max(initial=0)) + 1), dtype=np.uint16)
+    lut[labels] = cluster_ids
+    lut[0] = 0
+    return _gather_u16(lut, np.ascontiguousarray(r))

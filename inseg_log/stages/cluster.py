@@ -15,7 +15,7 @@ from inseg_log.algorithms.mcl import (
     DistanceCache,
     MclConfig,
     MclResult,
-    cluster_image,
+    cluster_image_u16,
     cluster_segments,
 )
 from inseg_log.arrays import header, pack_array, pack_image, unpack_array, unpack_image
@@ -81,7 +81,7 @@ class ClusterStage(Stage):
         """The step from :meth:`prepare`'s result: stable ids (the state), image, messages."""
         labels = unpack_array(inputs[SEGMENTS].labels).astype(np.int64)
         ids = self.tracker.update(labels, result.assignment)
-        image = cluster_image(unpack_image(inputs[RENDERED]), labels, ids)  # uint16 R
+        image = cluster_image_u16(unpack_image(inputs[RENDERED]), labels, ids)  # 16UC1 R
         return {
             ASSIGNMENTS: ClusterAssignments(
                 header=header(frame.index, frame.stamp_ns),
