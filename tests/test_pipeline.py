@@ -3,17 +3,29 @@ snapshots that restore bit for bit."""
 
 from __future__ import annotations
 
+import itertools
 import time
+from collections.abc import Mapping
+from typing import Any, ClassVar
 
 import numpy as np
 import pytest
 
-from inseg_log.arrays import unpack_array
+from inseg_log.arrays import header, pack_array, unpack_array
 from inseg_log.camera import frame_messages
 from inseg_log.pipeline import Pipeline, downstream_of, producers
-from inseg_log.stage import FrameContext
+from inseg_log.schemas.inseg.v1.geometry_pb2 import Superpixels
+from inseg_log.stage import Channel, FrameContext, Stage
 
-from stages_for_tests import TEST_TABLE, ColorMean, Combine, DepthSum, TinySource, make_config
+from stages_for_tests import (
+    TEST_TABLE,
+    ColorMean,
+    Combine,
+    DepthSum,
+    MeanConfig,
+    TinySource,
+    make_config,
+)
 
 
 def _run(config, frames: int = 5) -> list[dict[str, bytes]]:
@@ -192,3 +204,115 @@ def test_states_captured_with_frames_in_flight_are_those_after_their_frame() -> 
     for index, states in captured.items():
         np.testing.assert_array_equal(states["depthsum"]["total"], expected[index])
     assert not np.array_equal(expected[1], expected[4])
+
+
+class Prepared(Stage):
+    """Stateful, with a pure part (``prepare``: the colour mean of the frame, slowly) and a
+    state update (``step_prepared``: the running sum of those means)."""
+
+    name = "prepared"
+    config_model = MeanConfig
+    inputs = ("/test/colormean",)
+    outputs = (Channel("/test/prepared", Superpixels),)
+    stateful = True
+    spans: ClassVar[list[tuple[int, float, float]]] = []
+    fail_on: ClassVar[set[int]] = set()
+
+    def __init__(self, config: Any, run: Any) -> None:
+        super().__init__(config, run)
+        self.total = np.zeros(3, np.float64)
+
+    def prepare(self, frame: FrameContext, inputs: Mapping[str, Any]) -> np.ndarray:
+        t0 = time.perf_counter()
+        if frame.index in Prepared.fail_on:
+            raise ValueError("no colour")
+        time.sleep(self.config.delay_s)
+        value = unpack_array(inputs["/test/colormean"].mean_lab).astype(np.float64).ravel()
+        Prepared.spans.append((frame.index, t0, time.perf_counter()))
+        return value
+
+    def step_prepared(
+        self, frame: FrameContext, inputs: Mapping[str, Any], value: np.ndarray
+    ) -> dict[str, Any]:
+        self.total = self.total + value
+        return {
+            "/test/prepared": Superpixels(
+                header=header(frame.index, frame.stamp_ns), mean_lab=pack_array(self.total)
+            )
+        }
+
+    def step(self, frame: FrameContext, inputs: Mapping[str, Any]) -> dict[str, Any]:
+        return self.step_prepared(frame, inputs, self.prepare(frame, inputs))
+
+    def snapshot(self) -> dict[str, np.ndarray]:
+        return {"total": self.total.copy()}
+
+    def restore(self, state: Mapping[str, np.ndarray]) -> None:
+        self.total = np.array(state["total"], dtype=np.float64)
+
+
+PREPARED_TABLE = (ColorMean, Prepared)
+
+
+def _prepared_outputs(
+    overrides: tuple[str, ...], prepare_ahead: bool, frames: int = 6
+) -> list[dict[str, bytes]]:
+    from inseg_log.config import build_config, pipeline_config_model
+
+    config = build_config(overrides=overrides, model=pipeline_config_model(PREPARED_TABLE))
+    with Pipeline(PREPARED_TABLE, config, prepare_ahead=prepare_ahead) as pipeline:
+        items = (
+            (FrameContext(f.index, f.timestamp_ns), frame_messages(f, "16UC1"))
+            for f in TinySource(frames)
+        )
+        results = pipeline.stream(items)
+        return [{t: m.SerializeToString() for t, m in r.outputs().items()} for r in results]
+
+
+def test_prepare_ahead_runs_pure_parts_of_several_frames_at_once() -> None:
+    """With ``prepare_ahead`` the pure parts of the frames in flight overlap in time (the
+    stage's steps cannot: they change its state), and the outputs are the frame-by-frame run's
+    (the running sums, computed here independently from the colour means)."""
+    Prepared.spans.clear()
+    Prepared.fail_on = set()
+    one = _prepared_outputs(("recorder.concurrent=false", "prepared.delay_s=0.02"), False)
+    Prepared.spans.clear()
+    ahead = _prepared_outputs(
+        ("recorder.workers=3", "recorder.frames_in_flight=3", "prepared.delay_s=0.02"), True
+    )
+    assert ahead == one and len(ahead) == 6
+    means = [
+        unpack_array(Superpixels.FromString(o["/test/colormean"]).mean_lab).astype(np.float64)
+        for o in ahead
+    ]
+    last = unpack_array(Superpixels.FromString(ahead[-1]["/test/prepared"]).mean_lab)
+    np.testing.assert_allclose(last, np.sum(means, axis=0).ravel(), rtol=1e-12)
+    spans = sorted(Prepared.spans, key=lambda s: s[1])
+    assert sorted(i for i, _, _ in spans) == list(range(6))
+    overlapping = [a for a, b in itertools.pairwise(spans) if b[1] < a[2]]
+    assert overlapping, "no two frames' pure parts ran at the same time"
+
+
+def test_a_failing_prepare_leaves_the_error_to_the_step() -> None:
+    """A prepare that raises is not the frame's failure by itself: the step runs without its
+    value and meets the same error, named by the stage as a skipped frame."""
+    from inseg_log.config import build_config, pipeline_config_model
+    from inseg_log.errors import FrameSkipped
+
+    Prepared.fail_on = {1}
+    try:
+        config = build_config(
+            overrides=("recorder.workers=3", "recorder.frames_in_flight=3"),
+            model=pipeline_config_model(PREPARED_TABLE),
+        )
+        frames = list(TinySource(3))
+        with Pipeline(PREPARED_TABLE, config, prepare_ahead=True) as pipeline:
+            jobs = [
+                pipeline.submit(FrameContext(f.index, f.timestamp_ns), frame_messages(f, "16UC1"))
+                for f in frames
+            ]
+            assert pipeline.result(jobs[0]).frame.index == 0
+            with pytest.raises(FrameSkipped, match="prepared"):
+                pipeline.result(jobs[1])
+    finally:
+        Prepared.fail_on = set()
