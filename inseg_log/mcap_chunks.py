@@ -17,6 +17,7 @@ still without decoding).
 from __future__ import annotations
 
 import json
+import mmap
 import struct
 import zlib
 from collections.abc import Callable, Iterator, Mapping
@@ -246,7 +247,7 @@ class RawChunk:
     """
 
     index: ChunkIndex
-    record: bytes
+    record: bytes | memoryview  # a view on the mapped file (ChunkFile.raw)
     message_indexes: bytes
     counts: dict[int, int]
     record_crc: int | None = None
@@ -422,6 +423,8 @@ class ChunkFile:
         dict) when already read, e.g. by ``Recording``, are not read again."""
         self.path = Path(path)
         self._stream = open(self.path, "rb")  # noqa: SIM115 - closed in close()
+        self._map: mmap.mmap | None = None  # the file mapped for raw(), on first use
+        self._view: memoryview | None = None
         try:
             if summary is None or metadata is None:
                 reader = make_reader(self._stream)
@@ -444,7 +447,24 @@ class ChunkFile:
             raise
 
     def close(self) -> None:
+        if self._map is not None:
+            try:
+                self._view.release()  # type: ignore[union-attr]
+                self._map.close()
+            except BufferError:  # a chunk's view is still referenced: closed when collected
+                pass
+            self._map = self._view = None
         self._stream.close()
+
+    def _mapped(self) -> memoryview | None:
+        """The whole file as a read-only memoryview (None where it cannot be mapped)."""
+        if self._view is None:
+            try:
+                self._map = mmap.mmap(self._stream.fileno(), 0, access=mmap.ACCESS_READ)
+            except (OSError, ValueError):
+                return None
+            self._view = memoryview(self._map)
+        return self._view
 
     def __enter__(self) -> ChunkFile:
         return self
@@ -460,14 +480,22 @@ class ChunkFile:
         return bool(offsets) and min(offsets.values()) == end
 
     def raw(self, index: ChunkIndex) -> RawChunk:
-        """The chunk and its message indexes as bytes (no decompression)."""
-        self._stream.seek(index.chunk_start_offset)
-        record = self._stream.read(index.chunk_length)
+        """The chunk and its message indexes as bytes (no decompression); the chunk record is
+        a view on the mapped file (no copy), valid until ``close``."""
         offsets = index.message_index_offsets
         end = index.chunk_start_offset + index.chunk_length
+        contiguous = bool(offsets) and min(offsets.values()) == end
+        view = self._mapped()
         indexes = b""
-        if offsets and min(offsets.values()) == end:
-            indexes = self._stream.read(index.message_index_length)
+        if view is not None:
+            record: bytes | memoryview = view[index.chunk_start_offset : end]
+            if contiguous:
+                indexes = bytes(view[end : end + index.message_index_length])
+        else:
+            self._stream.seek(index.chunk_start_offset)
+            record = self._stream.read(index.chunk_length)
+            if contiguous:
+                indexes = self._stream.read(index.message_index_length)
         counts = _message_counts(indexes) if indexes else {}
         if len(record) != index.chunk_length:
             raise ValueError(f"{self.path}: truncated chunk at {index.chunk_start_offset}")
@@ -476,7 +504,7 @@ class ChunkFile:
         known = self.record_crcs.get(index.chunk_start_offset)
         crc = crc32(record) if known is not None and known[0] == len(record) else None
         if crc is None or crc != known[1]:
-            _check_chunk(self.path, record, index.chunk_start_offset)
+            _check_chunk(self.path, bytes(record), index.chunk_start_offset)
             crc = None
         return RawChunk(
             index=index, record=record, message_indexes=indexes, counts=counts, record_crc=crc
