@@ -461,18 +461,16 @@ class DistanceCache:
                 new_pos = old_pos = np.arange(labels.size)
             else:
                 _, new_pos, old_pos = np.intersect1d(labels, self._labels, return_indices=True)
-            same = (
-                (inputs.w[new_pos] == old.w[old_pos])
-                & np.all(inputs.a[new_pos] == old.a[old_pos], axis=1)
-                & np.all(inputs.b[new_pos] == old.b[old_pos], axis=1)
-                & np.all(inputs.c[new_pos] == old.c[old_pos], axis=1)
-            )
+            same = _same_rows(
+                new_pos, old_pos, inputs.w, old.w, inputs.a, old.a, inputs.b, old.b,
+                inputs.c, old.c,
+            )  # fmt: skip
             keep_new, keep_old = new_pos[same], old_pos[same]
             if np.array_equal(labels, self._labels):
                 d = self._d
             else:
                 d = np.empty((labels.size, labels.size))
-                d[np.ix_(keep_new, keep_new)] = self._d[np.ix_(keep_old, keep_old)]
+                _put_block(d, keep_new, self._d, keep_old)  # d[ix_(new, new)] = old[ix_(old, old)]
             mask = np.ones(labels.size, dtype=bool)
             mask[keep_new] = False
             changed = np.flatnonzero(mask)
@@ -480,11 +478,54 @@ class DistanceCache:
         if d is None:
             d = rows
         else:
-            d[changed, :] = rows
-            d[:, changed] = rows.T
+            _put_rows(d, changed, rows)
         self._labels, self._inputs, self._d = labels.copy(), inputs, d
         self.recomputed_rows = int(changed.size)
         return d
+
+
+@numba.njit(cache=True, nogil=True)
+def _same_rows(new_pos, old_pos, w_new, w_old, a_new, a_old, b_new, b_old, c_new, c_old):
+    """(P,) bool: whether row ``new_pos[p]`` of the new inputs equals row ``old_pos[p]`` of the
+    old ones in w, a, b and c (float ==, as numpy's ``np.all(x == y, axis=1)``)."""
+    out = np.empty(new_pos.shape[0], dtype=np.bool_)
+    for p in range(new_pos.shape[0]):
+        i, k = new_pos[p], old_pos[p]
+        same = w_new[i] == w_old[k]
+        for q in range(a_new.shape[1]):
+            if not same:
+                break
+            same = a_new[i, q] == a_old[k, q]
+        for q in range(b_new.shape[1]):
+            if not same:
+                break
+            same = b_new[i, q] == b_old[k, q]
+        for q in range(c_new.shape[1]):
+            if not same:
+                break
+            same = c_new[i, q] == c_old[k, q]
+        out[p] = same
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _put_block(d, new, old_d, old):
+    """``d[np.ix_(new, new)] = old_d[np.ix_(old, old)]``."""
+    for r in range(new.shape[0]):
+        src, dst = old_d[old[r]], d[new[r]]
+        for c in range(new.shape[0]):
+            dst[new[c]] = src[old[c]]
+
+
+@numba.njit(cache=True, nogil=True)
+def _put_rows(d, changed, rows):
+    """``d[changed, :] = rows`` then ``d[:, changed] = rows.T`` (in that order, as numpy)."""
+    for r in range(changed.shape[0]):
+        d[changed[r], :] = rows[r]
+    for r in range(changed.shape[0]):
+        j = changed[r]
+        for i in range(d.shape[0]):
+            d[i, j] = rows[r, i]
 
 
 # MCL runs on T = M^T (C order), so each column of the column-stochastic M is a contiguous row.
@@ -1132,18 +1173,42 @@ def _transition_csr(d: np.ndarray, config: MclConfig) -> tuple[np.ndarray, np.nd
         ptr, idx = _symmetric_knn_edges(_knn_lists(np.ascontiguousarray(d), config.knn))
     else:
         ptr, idx = _all_pairs(n)
-    rows = np.repeat(np.arange(n), np.diff(ptr))
-    values = np.exp(-config.eta * d[rows, idx])
+    rows, exponent = _edge_exponents(d, ptr, idx, -config.eta)  # -eta * d[rows, idx]
+    values = np.exp(exponent)  # numpy's exp, as scipy's construction
     keep = values >= config.similarity_threshold if config.similarity_threshold > 0 else None
     if keep is not None:
         rows, idx, values = rows[keep], idx[keep], values[keep]
     indptr, indices, data = _transposed_with_diagonal(rows, idx, values, n)
     totals = np.add.reduceat(data, indptr[:-1])  # every row holds its diagonal: none empty
-    scale = np.where(totals > 0, 1.0 / np.where(totals > 0, totals, 1.0), 0.0)
-    data = np.repeat(scale, np.diff(indptr)) * data
-    if not data.all():  # a product that underflowed: scipy's product drops it
+    if not _scale_rows(indptr, data, totals):  # a product that underflowed: scipy drops it
         indptr, indices, data = _drop_zeros(indptr, indices, data)
     return indptr, indices, data
+
+
+@numba.njit(cache=True, nogil=True)
+def _edge_exponents(d, ptr, idx, neg_eta):
+    """The source row of each CSR edge (``np.repeat(arange(n), diff(ptr))``) and
+    ``neg_eta * d[row, idx]`` (the same product as numpy's ``-eta * d[rows, idx]``)."""
+    rows = np.empty(idx.shape[0], dtype=np.int64)
+    out = np.empty(idx.shape[0])
+    for i in range(ptr.shape[0] - 1):
+        for e in range(ptr[i], ptr[i + 1]):
+            rows[e] = i
+            out[e] = neg_eta * d[i, idx[e]]
+    return rows, out
+
+
+@numba.njit(cache=True, nogil=True)
+def _scale_rows(indptr, data, totals):
+    """``data *= 1 / total`` of its row (0 where the total is not positive), in place, as
+    ``np.repeat(scale, diff(indptr)) * data``; returns whether every product is non-zero."""
+    nonzero = True
+    for i in range(indptr.shape[0] - 1):
+        scale = 1.0 / totals[i] if totals[i] > 0 else 0.0
+        for p in range(indptr[i], indptr[i + 1]):
+            data[p] = scale * data[p]
+            nonzero = nonzero and data[p] != 0.0
+    return nonzero
 
 
 @numba.njit(cache=True, nogil=True)
