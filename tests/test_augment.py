@@ -9,16 +9,20 @@ from scipy.special import softmax
 from inseg_log.classes import TRAINED_CLASSES
 from inseg_log.training.augment import (
     IGNORE,
+    OUTLIER,
     DomainRandomConfig,
     TextureBank,
     randomize,
     randomize_depth,
+    randomize_rgbd,
 )
 from inseg_log.training.calibration import (
     apply_temperature,
     calibration_report,
+    entropy_auroc,
     expected_calibration_error,
     fit_temperature,
+    novelty_report,
 )
 
 OBJECTS = TRAINED_CLASSES.index("objects")
@@ -65,6 +69,27 @@ def test_randomize_crop_flip_and_bank() -> None:
         randomize(color, targets[:10], instance, np.random.default_rng(0))
 
 
+def test_anomalies_are_flat_outliers_and_off_by_default() -> None:
+    color, targets, instance = _frame()
+    geometry = np.random.default_rng(5).random((60, 80, 4)).astype(np.float32)
+    still = DomainRandomConfig(scale=(1.0, 1.0), hflip=False, clutter=(0, 0), p_border=0.0)
+    seen = 0
+    for seed in range(8):
+        _, labels, _ = randomize_rgbd(color, targets, instance, None,
+                                      np.random.default_rng(seed), still)  # fmt: skip
+        assert not (labels == OUTLIER).any()  # p_anomaly defaults to 0: the shipped recipe
+        config = still.model_copy(update={"p_anomaly": 1.0})
+        image, labels, geo = randomize_rgbd(color, targets, instance, geometry,
+                                            np.random.default_rng(seed), config)  # fmt: skip
+        outlier = labels == OUTLIER
+        assert outlier.any() and outlier.mean() < 0.5
+        # Only labels change, and only to OUTLIER; the geometry stays that of the surface.
+        np.testing.assert_array_equal(labels[~outlier], targets[~outlier])
+        np.testing.assert_array_equal(geo, geometry)
+        seen += int(outlier[:, :40].any()) + 2 * int(outlier[:, 40:].any())
+    assert seen >= 3  # on both surfaces over the seeds
+
+
 def test_randomize_depth_adds_holes_and_keeps_scale() -> None:
     depth = np.full((60, 80), 2.0, np.float32)
     depth[:, 40:] = 3.0
@@ -98,3 +123,20 @@ def test_ece_and_apply_temperature_match_direct_computations() -> None:
         apply_temperature(softmax(z, axis=0).astype(np.float32), 1.7),
         softmax(z / 1.7, axis=0), atol=1e-5,
     )  # fmt: skip
+
+
+def test_entropy_auroc_against_pairwise_count_and_novelty_report() -> None:
+    rng = np.random.default_rng(4)
+    scores = np.round(rng.normal(size=60), 1)  # ties on purpose
+    positive = rng.random(60) < 0.3
+    pos, neg = scores[positive], scores[~positive]
+    pairs = (pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()
+    assert entropy_auroc(scores, positive) == pytest.approx(pairs / (pos.size * neg.size))
+    assert np.isnan(entropy_auroc(scores, np.zeros(60, bool)))
+    # Flat logits on the novel pixels, peaked on the trained ones: a perfect detector.
+    logits = np.zeros((10, 9))
+    logits[:6, 0] = 8.0
+    report = novelty_report(logits, np.arange(10) >= 6)
+    assert report["auroc"] == 1.0 and report["novel_pixels"] == 4
+    assert report["entropy_novel"] == pytest.approx(np.log(9))
+    assert report["entropy_trained"] < 0.1

@@ -104,6 +104,24 @@ def test_all_novel_target_gives_zero_loss_and_gradient() -> None:
     assert torch.allclose(masked_cross_entropy(logits.detach(), mixed), expected)
 
 
+def test_uniform_cross_entropy_against_kl_to_uniform() -> None:
+    from inseg_log.training.train import uniform_cross_entropy
+
+    logits = torch.randn(2, 9, 4, 5, generator=torch.Generator().manual_seed(0)) * 3
+    mask = torch.zeros(2, 4, 5, dtype=torch.bool)
+    mask[0, 1:3, 2:] = True
+    mask[1, 0, 0] = True
+    log_p = torch.log_softmax(logits, dim=1).permute(0, 2, 3, 1)[mask]  # (N, 9)
+    kl = (torch.full_like(log_p, 1 / 9) * (np.log(1 / 9) - log_p)).sum(1).mean()
+    loss = uniform_cross_entropy(logits, mask)
+    assert float(loss) == pytest.approx(float(kl) + np.log(9), rel=1e-5)
+    flat = torch.zeros(1, 9, 2, 2, requires_grad=True)
+    uniform_cross_entropy(flat, torch.ones(1, 2, 2, dtype=torch.bool)).backward()
+    assert float(flat.grad.abs().max()) < 1e-7  # the uniform softmax is the minimum
+    empty = torch.zeros(1, 2, 2, dtype=torch.bool)
+    assert float(uniform_cross_entropy(logits[:1, :, :2, :2], empty)) == 0.0
+
+
 def test_weighted_cross_entropy_and_inverse_sqrt_weights() -> None:
     logits = torch.randn(1, 3, 1, 4)
     targets = torch.tensor([[[0, 1, 1, IGNORE_INDEX]]])

@@ -11,6 +11,8 @@ class and the image looks like a real consumer camera's, while the labels stay c
    photographic-like texture (crops of real photos from ``TextureBank``), each multiplied by the
    rendered shading so edges and lighting survive;
 3. clutter: textured blobs (ellipses, rotated boxes) on support surfaces, labelled ``objects``;
+   optionally (``p_anomaly``) flat appearance anomalies on any surface, targets ``OUTLIER``
+   (outlier exposure: the loss asks for the uniform distribution there);
 4. lighting: exposure, a smooth multiplicative illumination field, vignetting, gamma,
    white balance (warm/cool and green/magenta gains), saturation, contrast and sensor
    saturation (clipping in linear light);
@@ -37,6 +39,9 @@ from inseg_log.classes import TRAINED_CLASSES
 
 #: Target value of pixels the loss ignores (same as ``inseg_log.training.dataset.IGNORE_INDEX``).
 IGNORE = 255
+#: Target value of synthetic anomaly pixels (``p_anomaly``): the loss asks for the uniform
+#: distribution there (outlier exposure), not for a class.
+OUTLIER = 254
 _OBJECTS = TRAINED_CLASSES.index("objects")
 _SUPPORT = np.array([TRAINED_CLASSES.index(c) for c in ("floor", "table", "furniture", "bed",
                                                         "sofa")])  # fmt: skip
@@ -69,6 +74,10 @@ class DomainRandomConfig(BaseModel):
     noise_sigma: tuple[float, float] = Field((0.0, 7.0), description="Gaussian noise, 8-bit units.")
     p_jpeg: float = Field(0.6, ge=0, le=1)
     jpeg_quality: tuple[int, int] = (30, 95)
+    p_anomaly: float = Field(
+        0.0, ge=0, le=1, description="Crop gets flat appearance anomalies (targets ``OUTLIER``)."
+    )
+    anomalies: tuple[int, int] = Field((1, 2), description="Anomalies per such crop (inclusive).")
 
 
 class TextureBank:
@@ -255,6 +264,45 @@ def _clutter(
             geometry[seen, 3] *= np.float32(rng.uniform(0.85, 0.97))
 
 
+def _anomalies(
+    color: np.ndarray,
+    targets: np.ndarray,
+    config: DomainRandomConfig,
+    rng: np.random.Generator,
+    bank: TextureBank | None,
+) -> None:
+    """Paste flat appearance anomalies (in place): irregular blobs (thresholded value noise
+    inside an ellipse, as DRAEM's synthetic anomalies) of a foreign texture, multiplied by the
+    rendered shading, on any labelled surface; geometry is left as it is, so the network sees a
+    surface whose appearance does not fit its shape. Their targets become ``OUTLIER``.
+
+    color: (H, W, 3) float32 in [0, 1]; targets: (H, W) uint8.
+    """
+    height, width = targets.shape
+    labelled = np.flatnonzero(targets.ravel() < len(TRAINED_CLASSES))
+    if labelled.size == 0:
+        return
+    gray = color.mean(axis=2)
+    count = int(rng.integers(config.anomalies[0], config.anomalies[1] + 1))
+    for _ in range(count):
+        cy, cx = divmod(int(labelled[int(rng.integers(labelled.size))]), width)
+        size = rng.uniform(0.08, 0.3) * width
+        axes = (max(3, int(size * rng.uniform(0.5, 1.0))),
+                max(3, int(size * rng.uniform(0.5, 1.0))))  # fmt: skip
+        region = np.zeros((height, width), np.uint8)
+        cv2.ellipse(region, (cx, cy), axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
+        sel = region.astype(bool) & (value_noise_field(rng, width, height) > rng.uniform(0.2, 0.5))
+        if not sel.any():
+            continue
+        if bank is not None and rng.random() < 0.5:
+            texture = bank.sample(rng, width, height)
+        else:
+            texture = procedural_texture(rng, width, height)
+        shading = np.clip(gray[sel] / max(float(gray[sel].mean()), 1e-3), 0.0, 3.0)
+        color[sel] = np.clip(texture[sel] * shading[:, None], 0.0, 1.0)
+        targets[sel] = OUTLIER
+
+
 def _lighting(
     color: np.ndarray, config: DomainRandomConfig, rng: np.random.Generator
 ) -> np.ndarray:
@@ -399,6 +447,8 @@ def randomize_rgbd(
     if rng.random() >= config.p_rendered:
         color = _retexture(color, instance, config, rng, bank)
         _clutter(color, targets, config, rng, bank, geometry)
+    if config.p_anomaly > 0 and rng.random() < config.p_anomaly:
+        _anomalies(color, targets, config, rng, bank)
     color = _lighting(color, config, rng)
     _borders(color, targets, config, rng)
     out = _camera(color, config, rng)

@@ -82,6 +82,47 @@ def calibration_report(logits: np.ndarray, labels: np.ndarray, temperature: floa
     }
 
 
+def entropy_auroc(entropy: np.ndarray, positive: np.ndarray) -> float:
+    """Area under the ROC curve of ``entropy`` as a detector of ``positive`` pixels: the
+    probability that a random positive pixel has a higher entropy than a random negative one
+    (ties count half; Mann-Whitney U from average ranks). NaN without both kinds of pixels.
+
+    Args:
+        entropy: (N,) float scores; positive: (N,) bool.
+    """
+    from scipy.stats import rankdata
+
+    positive = np.asarray(positive, bool)
+    n_pos, n_neg = int(positive.sum()), int((~positive).sum())
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    ranks = rankdata(np.asarray(entropy, np.float64))
+    return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def novelty_report(logits: np.ndarray, novel: np.ndarray, temperature: float = 1.0) -> dict:
+    """How well the softmax entropy marks pixels of classes the network was not trained on
+    (what the discovery's entropy weighting relies on, paper eq. 10).
+
+    Args:
+        logits: (N, C) class scores of labelled pixels; novel: (N,) bool, the pixel's true class
+            is a novel one (else a trained one); temperature: T of the softmax.
+
+    Returns:
+        mean entropy (nats) of novel and of trained pixels, and the entropy's AUROC for novel.
+    """
+    z = np.asarray(logits, np.float64) / temperature
+    p = softmax(z, axis=1)
+    entropy = -(p * np.log(np.clip(p, 1e-12, None))).sum(1)
+    novel = np.asarray(novel, bool)
+    return {
+        "novel_pixels": int(novel.sum()),
+        "entropy_novel": float(entropy[novel].mean()) if novel.any() else float("nan"),
+        "entropy_trained": float(entropy[~novel].mean()) if (~novel).any() else float("nan"),
+        "auroc": entropy_auroc(entropy, novel),
+    }
+
+
 def apply_temperature(probs: np.ndarray, temperature: float) -> np.ndarray:
     """Re-temper softmax probabilities: ``softmax(log(probs) / T)`` equals ``softmax(z / T)`` for
     ``probs = softmax(z)``. probs: (C, H, W) float32 (channel-first); returns the same shape."""

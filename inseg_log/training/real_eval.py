@@ -13,7 +13,9 @@ trained classes **present in the ground truth** (of that frame / of all frames p
 
 Calibration (labelled pixels of trained classes only): expected calibration error, NLL, and the
 mean entropy of correctly and wrongly classified pixels, at T = 1 and at the checkpoint's
-``temperature`` (``inseg_log.training.calibration``).
+``temperature`` (``inseg_log.training.calibration``). Novelty (pixels of novel classes against
+those of trained classes): the mean entropy of each and the entropy's AUROC for novel pixels
+(``calibration.novelty_report``), as shipped.
 
 Usage::
 
@@ -30,11 +32,12 @@ import cv2
 import numpy as np
 import torch
 
-from inseg_log.classes import CLASS_ID, TRAINED_CLASSES
+from inseg_log.classes import CLASS_ID, NOVEL_CLASSES, TRAINED_CLASSES
 from inseg_log.sources.resize import resize_color, resize_nearest
-from inseg_log.training.calibration import calibration_report
+from inseg_log.training.calibration import calibration_report, novelty_report
 
 _TRAINED_IDS = np.array([CLASS_ID[c] for c in TRAINED_CLASSES])
+_NOVEL_IDS = np.array([CLASS_ID[c] for c in NOVEL_CLASSES])
 _N = 14  # class ids 0..13
 
 
@@ -99,7 +102,7 @@ def evaluate(folders: list[Path], checkpoint: Path, width: int = 320, height: in
     temperature = float(ckpt.get("temperature", 1.0))
     folded = bool(ckpt.get("temperature_folded", False))
     pooled = np.zeros((_N, _N), np.int64)
-    frames, logits_all, labels_all = [], [], []
+    frames, logits_all, labels_all, novel_all = [], [], [], []
     for folder in folders:
         for color_path, label_path in frame_paths(folder):
             color = cv2.imread(str(color_path), cv2.IMREAD_COLOR)[..., ::-1]
@@ -125,15 +128,20 @@ def evaluate(folders: list[Path], checkpoint: Path, width: int = 320, height: in
             keep = target >= 0
             logits_all.append(logits[keep])
             labels_all.append(target[keep])
+            novel_all.append(logits[np.isin(gt, _NOVEL_IDS)])
     if not frames:
         raise ValueError("no labelled frames (frame-*.class.png with a colour image) found")
     logits = np.concatenate(logits_all)
     labels = np.concatenate(labels_all)
+    novel_logits = np.concatenate(novel_all)
     iou = trained_iou(pooled)
+    novelty = novelty_report(np.concatenate([logits, novel_logits]),
+                             np.arange(len(logits) + len(novel_logits)) >= len(logits))  # fmt: skip
     return {
         "checkpoint": str(checkpoint),
         "frames": frames,
         "pooled": {"iou": iou, "mean_iou": mean_present(iou), "mean_iou_eval": mean_eval(pooled)},
+        "novelty": novelty,
         # A folded temperature is already in the logits: undo it for the uncalibrated row.
         "calibration": {
             "as shipped": calibration_report(logits, labels, 1.0),
@@ -166,6 +174,13 @@ def format_report(result: dict) -> str:
             f"calibration {key}: pixel acc {100 * cal['accuracy']:.1f}%, ECE "
             f"{100 * cal['ece']:.1f}%, NLL {cal['nll']:.3f}, entropy correct "
             f"{cal['entropy_correct']:.3f} / wrong {cal['entropy_wrong']:.3f} nats"
+        )
+    nov = result.get("novelty")
+    if nov is not None:
+        lines.append(
+            f"novelty: {nov['novel_pixels']} novel-class pixels, entropy novel "
+            f"{nov['entropy_novel']:.3f} / trained {nov['entropy_trained']:.3f} nats, AUROC "
+            f"{nov['auroc']:.3f}"
         )
     return "\n".join(lines)
 

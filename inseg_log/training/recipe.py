@@ -47,6 +47,8 @@ from inseg_log.algorithms.unet import (
 )
 from inseg_log.classes import TRAINED_CLASSES
 from inseg_log.training.augment import (
+    IGNORE,
+    OUTLIER,
     DomainRandomConfig,
     TextureBank,
     randomize_depth,
@@ -59,6 +61,7 @@ from inseg_log.training.train import (
     inverse_sqrt_weights,
     iou_per_class,
     masked_cross_entropy,
+    uniform_cross_entropy,
 )
 
 
@@ -199,6 +202,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="share of training crops whose depth gets sensor noise and holes")
     p.add_argument("--depth-scale", type=float, nargs=2, default=(0.8, 2.0),
                    help="range of the global depth scale (log-uniform) of training crops")
+    p.add_argument("--p-anomaly", type=float, default=0.0,
+                   help="share of training crops with flat appearance anomalies (outlier "
+                   "exposure, augment.OUTLIER)")
+    p.add_argument("--oe-weight", type=float, default=0.5,
+                   help="weight of the outlier-exposure loss on anomaly pixels")
     p.add_argument("--calibrate-only", action="store_true",
                    help="only fit and fold the temperature of OUTPUT (a finished run)")
     args = p.parse_args(argv)
@@ -215,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     config = DomainRandomConfig()
-    train_config = DomainRandomConfig(p_rendered=args.p_rendered)
+    train_config = DomainRandomConfig(p_rendered=args.p_rendered, p_anomaly=args.p_anomaly)
     bank = TextureBank.from_folder(args.textures) if args.textures else None
     train_frames = list_frames(args.train)
     val_frames = list_frames(args.val)[:: args.val_stride]
@@ -261,6 +269,7 @@ def main(argv: list[str] | None = None) -> int:
             "geometry": model.config.geometry,
             "p_depth_noise": args.p_depth_noise if use_geometry else None,
             "depth_scale": list(args.depth_scale) if use_geometry else None,
+            "oe_weight": args.oe_weight if args.p_anomaly > 0 else None,
         },
         "augment": train_config.model_dump(mode="json"),
         "data": {
@@ -299,7 +308,10 @@ def main(argv: list[str] | None = None) -> int:
             targets.append(t)
         x, t = _batch(images, targets)
         logits, _ = model(x)
-        loss = masked_cross_entropy(logits, t, weight)
+        outlier = t == OUTLIER
+        loss = masked_cross_entropy(logits, t.masked_fill(outlier, IGNORE), weight)
+        if args.p_anomaly > 0:
+            loss = loss + args.oe_weight * uniform_cross_entropy(logits, outlier)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()

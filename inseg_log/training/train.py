@@ -191,6 +191,24 @@ def masked_cross_entropy(
     return total / norm.clamp(min=1e-12)  # total is 0 when no pixel is labelled
 
 
+def uniform_cross_entropy(logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Outlier exposure (Hendrycks et al. 2019): mean cross-entropy to the uniform distribution
+    over the pixels of ``mask``.
+
+    Args:
+        logits: (B, C, H, W) float scores.
+        mask: (B, H, W) bool, the outlier pixels.
+
+    Returns:
+        Scalar ``mean_u (logsumexp(logits_u) - mean_c logits_uc)``: at least log C, reached by
+        the uniform softmax (minus log C it is the KL divergence from uniform); 0 with zero
+        gradient when the mask is empty.
+    """
+    per_pixel = torch.logsumexp(logits, dim=1) - logits.mean(dim=1)
+    count = mask.sum()
+    return (per_pixel * mask).sum() / count.clamp(min=1)
+
+
 def class_pixel_counts(dataset: LabelledFrameDataset) -> np.ndarray:
     """(n_trained,) int64 pixel count per trained class over all frames of ``dataset``."""
     counts = np.zeros(len(TRAINED_CLASSES), dtype=np.int64)
