@@ -604,6 +604,11 @@ def summary_lines(js: Mapping[str, Any]) -> list[str]:
             f"run), CPU {r['cpu_ms_per_frame']:.1f} ms/frame (x{r['cpu_speedup']:.1f}); "
             f"{r['chunks_copied']} chunks copied as bytes, {r['chunks_unpacked']} unpacked; "
             f"stages run: {', '.join(r['stages_run'])}"
+            + (
+                f"; {r['frames_in_flight']} frames in flight, load {r['load_1min'][0]:.1f}"
+                if "load_1min" in r
+                else ""
+            )
         )
     load = js.get("load_average") or []
     lines.append(
@@ -849,11 +854,13 @@ def run_bench(
     replays: dict[str, dict[str, Any]] = {}
     if replay:
         from inseg_log.replayer.replay import replay as replay_recording
+        from inseg_log.replayer.replay import replay_depth
 
         full_ms = float(np.mean(recorded))
         full_cpu = float(np.mean(process_cpu))
         for stage in replay_from:
             say(f"replaying from {stage}")
+            load_before = _load()
             c1 = time.process_time()
             done = replay_recording(
                 recording,
@@ -871,6 +878,8 @@ def run_bench(
                 "chunks_copied": done.chunks_copied,
                 "chunks_unpacked": done.chunks_unpacked,
                 "stages_run": list(done.plan.stages),
+                "frames_in_flight": replay_depth(config),
+                "load_1min": [load_before, _load()],  # parallel gains need a free second core
             }
         if "cluster" in replays:
             replay_ms = replays["cluster"]["ms_per_frame"]
