@@ -19,6 +19,7 @@ synthetic rooms (frames 0..N-1). Levers:
 - ``decay90`` / ``decay70``: a decaying TSDF: before each integration the weights of the voxels
   in the frustum blocks are multiplied by 0.9 / 0.7 (not below 3, the render's weight
   threshold), so old views stop dominating (an exponential window of ~10 / ~3 observations).
+- ``A+B``: levers A and B together (e.g. ``decay90+assoc2``).
 - ``nearmap_gt``: a diagnostic on the 7-Scenes sample only: the map of frames 0-99 is fused at
   their ground-truth poses, then frames 100-199 are tracked and fused by our SLAM from GT pose
   99; printed next to the same second half when our SLAM built the first half's map.
@@ -30,7 +31,7 @@ import argparse
 import os
 import sys
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -162,6 +163,17 @@ LEVERS: dict[str, Callable[[], object]] = {
 }
 
 
+def lever(name: str) -> object:
+    """A lever's patch: one of LEVERS, decayNN (gamma NN / 100) or assocZ (z_ref Z m)."""
+    if name in LEVERS:
+        return LEVERS[name]()
+    if name.startswith("decay"):
+        return decaying_tsdf(int(name[5:]) / 100)
+    if name.startswith("assoc"):
+        return icp_variant(False, float(name[5:]))
+    raise SystemExit(f"unknown lever {name!r}")
+
+
 def track(frames: list, slam: DenseSlam | None = None) -> np.ndarray:
     """Poses (N, 4, 4) of our SLAM over ``frames`` (a fresh default one unless given)."""
     slam = slam or DenseSlam(SlamConfig())
@@ -206,7 +218,9 @@ def main() -> None:
         if name == "nearmap_gt":
             near_map_gt(seven)
             continue
-        with LEVERS[name]():
+        with ExitStack() as stack:
+            for part in name.split("+"):  # "decay90+assoc2": both patches at once
+                stack.enter_context(lever(part))  # type: ignore[arg-type]
             cells = [f"7S {a}-{b - 1}: {figure(track(seven[a:b]), seven[a:b])}"
                      for a, b in ((0, 100), (100, 200), (0, 200))]  # fmt: skip
             cells += [f"{s}: {figure(track(fr), fr)}" for s, fr in rooms.items()]
