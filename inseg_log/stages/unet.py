@@ -32,12 +32,17 @@ OUTPUTS = "/unet/outputs"
 PREDICTION = "/unet/prediction"
 FEATURES_DEBUG = "/unet/features"
 
-BUILTIN_CHECKPOINT = Path(__file__).resolve().parents[1] / "assets" / "unet_synthetic.pt"
-#: The shipped network with geometry inputs (RGB + camera-frame normal + depth): better on real
-#: images' trained classes, worse at keeping novel flat classes (pictures) apart; results.md.
-BUILTIN_GEOMETRY_CHECKPOINT = BUILTIN_CHECKPOINT.with_name("unet_synthetic_geometry.pt")
+ASSETS = Path(__file__).resolve().parents[1] / "assets"
+#: The default network: RGB + camera-frame normal + depth, trained with outlier exposure on flat
+#: appearance anomalies so that novel flat classes (pictures) stay uncertain (results.md).
+BUILTIN_CHECKPOINT = ASSETS / "unet_geometry_oe.pt"
+#: The RGB-only network (the default until session 5): worse on real images' trained classes.
+BUILTIN_RGB_CHECKPOINT = ASSETS / "unet_synthetic.pt"
+#: The geometry network without outlier exposure: confident on novel flat classes; results.md.
+BUILTIN_GEOMETRY_CHECKPOINT = ASSETS / "unet_synthetic_geometry.pt"
 BUILTIN_CHECKPOINTS = {
     "builtin": BUILTIN_CHECKPOINT,
+    "builtin-rgb": BUILTIN_RGB_CHECKPOINT,
     "builtin-geometry": BUILTIN_GEOMETRY_CHECKPOINT,
 }
 #: network output index -> class id of inseg_log.classes
@@ -47,9 +52,10 @@ TRAINED_CLASS_IDS = np.array([CLASS_ID[c] for c in TRAINED_CLASSES], dtype=np.ui
 class UNetStageConfig(StrictModel):
     checkpoint: str = Field(
         "builtin",
-        description="'builtin' (shipped RGB network, synthetic rooms), 'builtin-geometry' (shipped "
-        "RGB + normal + depth network: better on real trained classes, worse on novel ones; see "
-        "docs/results.md) or a path",
+        description="'builtin' (shipped RGB + normal + depth network with outlier exposure, "
+        "synthetic rooms), 'builtin-rgb' (shipped RGB-only network), 'builtin-geometry' (RGB + "
+        "normal + depth without outlier exposure: confident on novel flat classes); see "
+        "docs/results.md; or a path",
     )
     device: Literal["auto", "cpu", "cuda"] = Field(
         "auto", description="'auto' uses CUDA when available; the CPU otherwise"
