@@ -79,8 +79,8 @@ def test_anomalies_are_flat_outliers_and_off_by_default() -> None:
                                       np.random.default_rng(seed), still)  # fmt: skip
         assert not (labels == OUTLIER).any()  # p_anomaly defaults to 0: the shipped recipe
         config = still.model_copy(update={"p_anomaly": 1.0})
-        image, labels, geo = randomize_rgbd(color, targets, instance, geometry,
-                                            np.random.default_rng(seed), config)  # fmt: skip
+        _, labels, geo = randomize_rgbd(color, targets, instance, geometry,
+                                        np.random.default_rng(seed), config)  # fmt: skip
         outlier = labels == OUTLIER
         assert outlier.any() and outlier.mean() < 0.5
         # Only labels change, and only to OUTLIER; the geometry stays that of the surface.

@@ -21,7 +21,7 @@ class and the image looks like a real consumer camera's, while the labels stay c
 6. camera: Gaussian or motion blur, down/up-sampling, Gaussian + shot + chroma noise, JPEG.
 
 ``randomize_depth`` adds depth noise and holes (multiplicative noise, dropped blobs, missing
-edges) for networks that take depth; the shipped network is RGB-only.
+edges) for networks that take depth (the shipped default does: RGB + normal + depth).
 
 Everything is vectorised (numpy LUTs over instance ids, OpenCV filters); one 160x120 crop takes a
 few milliseconds. Determinism: the output depends only on the inputs and the generator state.
