@@ -216,6 +216,16 @@ def _retexture(
     return out
 
 
+def _blob_texture(
+    rng: np.random.Generator, width: int, height: int, bank: TextureBank | None
+) -> np.ndarray:
+    """(height, width, 3) float32 texture of a pasted blob: a photo crop (half of the time, with a
+    bank) or a procedural texture."""
+    if bank is not None and rng.random() < 0.5:
+        return bank.sample(rng, width, height)
+    return procedural_texture(rng, width, height)
+
+
 def _clutter(
     color: np.ndarray,
     targets: np.ndarray,
@@ -249,10 +259,7 @@ def _clutter(
         sel = mask.astype(bool)
         if not sel.any():
             continue
-        if bank is not None and rng.random() < 0.5:
-            texture = bank.sample(rng, width, height)
-        else:
-            texture = procedural_texture(rng, width, height)
+        texture = _blob_texture(rng, width, height, bank)
         yy = np.nonzero(sel)[0].astype(np.float32)
         shade = 1.0 - 0.35 * (yy - yy.min()) / max(1.0, float(yy.max() - yy.min()))
         color[sel] = texture[sel] * shade[:, None] * np.float32(rng.uniform(0.5, 1.1))
@@ -294,10 +301,7 @@ def _anomalies(
         sel = region.astype(bool) & (value_noise_field(rng, width, height) > rng.uniform(0.2, 0.5))
         if not sel.any():
             continue
-        if bank is not None and rng.random() < 0.5:
-            texture = bank.sample(rng, width, height)
-        else:
-            texture = procedural_texture(rng, width, height)
+        texture = _blob_texture(rng, width, height, bank)
         shading = np.clip(gray[sel] / max(float(gray[sel].mean()), 1e-3), 0.0, 3.0)
         color[sel] = np.clip(texture[sel] * shading[:, None], 0.0, 1.0)
         targets[sel] = OUTLIER
