@@ -253,6 +253,20 @@ def test_cli_trains_on_a_dataset_with_init_and_resume_rules(nyu, rooms, tmp_path
         assert message in err and "\n" not in err, (argv, err)
 
 
+def test_cli_sets_nested_sections_outlier_exposure_and_geometry(rooms, tmp_path, capsys):
+    out = tmp_path / "oe.pt"
+    argv = _cli(str(rooms), "-o", str(out), "--epochs", "1", "--set", "augment.p_anomaly=0.5",
+                "--set", "unet.channels=[8,16,24]", "--set", "unet.feature_dim=16")
+    assert main(argv) == 0
+    model, ckpt = load_checkpoint(out)
+    assert ckpt["augment"]["p_anomaly"] == 0.5 and model.config.channels == (8, 16, 24)
+    capsys.readouterr()
+    assert main(_cli(str(rooms), "-o", str(tmp_path / "bad.pt"), "--set",
+                     "augment.p_anomaly=2")) == 2  # fmt: skip
+    err = capsys.readouterr().err.strip()
+    assert "augment.p_anomaly" in err and "\n" not in err
+
+
 def test_cli_class_misfit_is_one_line(rooms, tmp_path, capsys) -> None:
     _write_folder(tmp_path / "raw", 9, 1, lambda i: np.full((H, W), 200, np.uint16))
     init = _tiny_checkpoint(rooms, tmp_path / "init.pt")

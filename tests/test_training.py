@@ -170,6 +170,37 @@ def test_augment_keeps_color_label_correspondence() -> None:
     np.testing.assert_array_equal(a[0], b[0])
 
 
+def test_augment_anomalies_and_the_training_loss_with_outlier_exposure(data_root: Path) -> None:
+    from inseg_log.training.augment import OUTLIER
+    from inseg_log.training.dataset import LabelledFrameDataset
+    from inseg_log.training.train import training_loss, uniform_cross_entropy
+
+    frames = find_labelled_frames(data_root)
+    plain = LabelledFrameDataset(frames, W, H, AugmentConfig(), seed=1)
+    exposed = LabelledFrameDataset(frames, W, H, AugmentConfig(p_anomaly=1.0), seed=1)
+    assert not any((plain.item(i, 0)[1] == OUTLIER).any() for i in range(len(frames)))
+    marked = [exposed.item(i, 0)[1] == OUTLIER for i in range(len(frames))]
+    # (a blob's noise mask can miss a tiny 64x48 frame's labelled pixels now and then)
+    assert sum(m.any() for m in marked) >= len(marked) - 1
+    assert max(m.mean() for m in marked) < 0.6
+    # The loss: cross-entropy off the anomaly pixels plus oe_weight x the uniform term on them.
+    images, targets = (torch.from_numpy(np.stack(a)) for a in zip(
+        *(exposed.item(i, 0) for i in range(2)), strict=True))  # fmt: skip
+    logits = torch.randn(2, 9, H, W, generator=torch.Generator().manual_seed(1))
+    config = AugmentConfig(p_anomaly=1.0, oe_weight=0.3)
+    outlier = targets == OUTLIER
+    assert outlier.any()
+    expected = masked_cross_entropy(logits, targets.masked_fill(outlier, IGNORE_INDEX)) + (
+        0.3 * uniform_cross_entropy(logits, outlier))  # fmt: skip
+    assert float(training_loss(logits, targets, None, config)) == pytest.approx(float(expected))
+    assert images.shape[1] == 3
+    clean = targets.masked_fill(outlier, IGNORE_INDEX)
+    assert float(training_loss(logits, clean, None, AugmentConfig())) == pytest.approx(
+        float(masked_cross_entropy(logits, clean)))  # fmt: skip
+    result = train(_config(data_root, epochs=1, augment=config), progress=False)
+    assert np.isfinite(result.metrics[-1].train_loss)
+
+
 def test_metrics_against_hand_computation() -> None:
     targets = np.array([0, 0, 1, 1, 2, IGNORE_INDEX])
     predicted = np.array([0, 1, 1, 1, 0, 2])

@@ -126,8 +126,10 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="inseg-train-") as tmp:
         train_dirs = _resolve(specs or ["synthetic"], Path(tmp), args.rooms, args.frames, "train")
         val_dirs = _resolve(args.val_specs, Path(tmp), args.rooms, args.frames, "val")
+        # the nested sections exist so that --set unet.KEY=... / augment.KEY=... find them
         base: dict[str, Any] = {"train_dirs": train_dirs, "val_dirs": val_dirs,
-                                "output": str(args.output), "epochs": args.epochs}
+                                "output": str(args.output), "epochs": args.epochs,
+                                "unet": {}, "augment": {}}
         if args.init is not None:
             base["init"] = str(args.init)
         if args.checkpoint_every is not None:

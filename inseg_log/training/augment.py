@@ -271,12 +271,12 @@ def _clutter(
             geometry[seen, 3] *= np.float32(rng.uniform(0.85, 0.97))
 
 
-def _anomalies(
+def paste_anomalies(
     color: np.ndarray,
     targets: np.ndarray,
     config: DomainRandomConfig,
     rng: np.random.Generator,
-    bank: TextureBank | None,
+    bank: TextureBank | None = None,
 ) -> None:
     """Paste flat appearance anomalies (in place): irregular blobs (thresholded value noise
     inside an ellipse, as DRAEM's synthetic anomalies) of a foreign texture, multiplied by the
@@ -452,7 +452,7 @@ def randomize_rgbd(
         color = _retexture(color, instance, config, rng, bank)
         _clutter(color, targets, config, rng, bank, geometry)
     if config.p_anomaly > 0 and rng.random() < config.p_anomaly:
-        _anomalies(color, targets, config, rng, bank)
+        paste_anomalies(color, targets, config, rng, bank)
     color = _lighting(color, config, rng)
     _borders(color, targets, config, rng)
     out = _camera(color, config, rng)

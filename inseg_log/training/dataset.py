@@ -268,6 +268,17 @@ class AugmentConfig(BaseModel):
     channel_gain: float = Field(
         default=0.08, ge=0.0, lt=1.0, description="Per-channel (R, G, B) gain in 1 +- this."
     )
+    p_anomaly: float = Field(
+        default=0.0,
+        ge=0.0,
+        le=1.0,
+        description="Share of training crops given 1-2 flat appearance anomalies whose pixels the "
+        "loss pushes to the uniform softmax (outlier exposure, as the shipped default network was "
+        "trained; training.augment.OUTLIER); 0: off.",
+    )
+    oe_weight: float = Field(
+        default=0.5, ge=0.0, description="Weight of the outlier-exposure loss (with p_anomaly)."
+    )
 
 
 def augment(
@@ -326,7 +337,15 @@ def augment_rgbd(
     channel = 1.0 + rng.uniform(-config.channel_gain, config.channel_gain, size=3)
     mean = out.mean()
     out = ((out - mean) * contrast + mean) * (gain * channel.astype(np.float32))
-    return np.clip(out, 0.0, 255.0), np.ascontiguousarray(targets), geometry
+    out = np.clip(out, 0.0, 255.0)
+    if config.p_anomaly > 0 and rng.random() < config.p_anomaly:
+        from inseg_log.training.augment import DomainRandomConfig, paste_anomalies
+
+        unit = out / np.float32(255.0)
+        targets = np.array(targets)  # a writable copy (targets may be a flipped view)
+        paste_anomalies(unit, targets, DomainRandomConfig(), rng)
+        out = unit * np.float32(255.0)
+    return out, np.ascontiguousarray(targets), geometry
 
 
 class LabelledFrameDataset:

@@ -209,6 +209,23 @@ def uniform_cross_entropy(logits: torch.Tensor, mask: torch.Tensor) -> torch.Ten
     return (per_pixel * mask).sum() / count.clamp(min=1)
 
 
+def training_loss(
+    logits: torch.Tensor,
+    targets: torch.Tensor,
+    weight: torch.Tensor | None,
+    augment: AugmentConfig,
+) -> torch.Tensor:
+    """Weighted cross-entropy on labelled pixels, plus (with ``augment.p_anomaly``) the
+    outlier-exposure term on the anomaly pixels (targets ``augment.OUTLIER``)."""
+    from inseg_log.training.augment import OUTLIER
+
+    outlier = targets == OUTLIER
+    loss = masked_cross_entropy(logits, targets.masked_fill(outlier, IGNORE_INDEX), weight)
+    if augment.p_anomaly > 0:
+        loss = loss + augment.oe_weight * uniform_cross_entropy(logits, outlier)
+    return loss
+
+
 def class_pixel_counts(dataset: LabelledFrameDataset) -> np.ndarray:
     """(n_trained,) int64 pixel count per trained class over all frames of ``dataset``."""
     counts = np.zeros(len(TRAINED_CLASSES), dtype=np.int64)
@@ -440,7 +457,7 @@ def train(
                     indices = order[step * config.batch_size : (step + 1) * config.batch_size]
                     images, targets = _load_batch(train_set, indices, epoch, device)
                     logits, _ = model(images)
-                    loss = masked_cross_entropy(logits, targets, weight)
+                    loss = training_loss(logits, targets, weight, config.augment)
                     optimiser.zero_grad(set_to_none=True)
                     loss.backward()
                     optimiser.step()
