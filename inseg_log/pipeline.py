@@ -425,7 +425,7 @@ class Pipeline:
         wall0, cpu0 = time.perf_counter(), time.thread_time()
         try:
             value: Any = stage.prepare(job.frame, view)  # type: ignore[attr-defined]
-        except Exception:
+        except BaseException:  # never lose the worker: the step meets the error itself
             value = _UNPREPARED
         cpu_ms = (time.thread_time() - cpu0) * 1e3
         wall_ms = (time.perf_counter() - wall0) * 1e3
@@ -498,7 +498,7 @@ class Pipeline:
             raise FrameSkipped(stage.name, str(exc).splitlines()[0] if str(exc) else "") from exc
         cpu_ms = (time.thread_time() - cpu0) * 1e3
         wall_ms = (time.perf_counter() - wall0) * 1e3
-        if prepared is not None:
+        if prepared is not None and prepared[0] is not _UNPREPARED:
             wall_ms, cpu_ms = wall_ms + prepared[1], cpu_ms + prepared[2]
         declared = {c.topic for c in stage.outputs}
         unknown = set(outputs) - declared

@@ -183,6 +183,10 @@ def test_cluster_image_u16() -> None:
     np.testing.assert_array_equal(out, [[0, 2, 2], [65535, 0, 0], [7, 1, 2]])
     with pytest.raises(ValueError, match="16UC1"):
         cluster_image_u16(rendered, labels, np.array([2, 65536, 1, 7]))
+    # an id above 65535 is fine while its label is not on the image (tracked off-screen)
+    wide = cluster_image_u16(rendered, np.array([3, 5, 9, 65535, 11]),
+                             np.array([2, 65535, 1, 7, 70000]))  # fmt: skip
+    np.testing.assert_array_equal(wide, out)
     with pytest.raises(ValueError, match="uint16"):
         cluster_image_u16(rendered.astype(np.int32), labels, ids)
 

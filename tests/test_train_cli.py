@@ -245,6 +245,8 @@ def test_cli_trains_on_a_dataset_with_init_and_resume_rules(nyu, rooms, tmp_path
               "-o", str(tmp_path / "y.pt")), "checkpoint not found"),
         (_cli("--data", f"nyuv2:{path},split=train", "--resume", "-o", str(out2)),
          "not an inseg-log training resume file"),
+        (_cli("--data", str(rooms), "--init", str(init), "--set", "unet.feature_dim=8",
+              "-o", str(tmp_path / "y.pt")), "with --init the network is the checkpoint's"),
     ]
     for argv, message in cases:
         capsys.readouterr()

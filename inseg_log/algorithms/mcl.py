@@ -1442,7 +1442,8 @@ def cluster_image_u16(
     rendered: np.ndarray, labels: np.ndarray, cluster_ids: np.ndarray
 ) -> np.ndarray:
     """:func:`cluster_image` of a uint16 rendered image as the uint16 image a 16UC1 message
-    holds (one pass, no int32 intermediate); ValueError when an id exceeds 65535.
+    holds (one pass, no int32 intermediate); ValueError when a pixel's id exceeds 65535 (ids of
+    labels not on the image may).
 
     Args:
         rendered: (H, W) uint16 segment labels, 0 = none.
@@ -1461,8 +1462,15 @@ def cluster_image_u16(
         raise ValueError("labels and cluster_ids must be equal-length 1-D arrays")
     if labels.size and (labels.min() < 0 or cluster_ids.min() < 0):
         raise ValueError("labels and cluster ids must be >= 0")
-    if cluster_ids.size and cluster_ids.max() > 0xFFFF:
-        raise ValueError("cluster ids do not fit 16UC1")
+    big = cluster_ids > 0xFFFF
+    if big.any():  # fine unless such an id is on a pixel (as packing the int32 image would say)
+        on_image = np.zeros(0x10000, dtype=bool)
+        on_image[r.ravel()] = True
+        shown = labels[big]
+        shown = shown[(shown > 0) & (shown <= 0xFFFF)]
+        if on_image[shown].any():
+            raise ValueError("cluster ids do not fit 16UC1")
+        cluster_ids = np.where(big, 0, cluster_ids)
     lut = np.zeros(max(0x10000, int(labels.max(initial=0)) + 1), dtype=np.uint16)
     lut[labels] = cluster_ids
     lut[0] = 0

@@ -122,6 +122,9 @@ def run(args: argparse.Namespace) -> int:
         resume_file.unlink()
     if args.init is not None and not args.init.is_file():
         raise InputError(f"checkpoint not found: {args.init}")
+    if args.init is not None and any(o.strip().startswith("unet.") for o in args.overrides):
+        raise InputError("--set unet.*: with --init the network is the checkpoint's (its "
+                         "architecture and inputs); drop the unet overrides or --init")
     specs = list(args.data) + list(args.data_specs)
     with tempfile.TemporaryDirectory(prefix="inseg-train-") as tmp:
         train_dirs = _resolve(specs or ["synthetic"], Path(tmp), args.rooms, args.frames, "train")

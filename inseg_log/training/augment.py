@@ -281,7 +281,9 @@ def paste_anomalies(
     """Paste flat appearance anomalies (in place): irregular blobs (thresholded value noise
     inside an ellipse, as DRAEM's synthetic anomalies) of a foreign texture, multiplied by the
     rendered shading, on any labelled surface; geometry is left as it is, so the network sees a
-    surface whose appearance does not fit its shape. Their targets become ``OUTLIER``.
+    surface whose appearance does not fit its shape. Their targets become ``OUTLIER``; a blob
+    centred on a labelled pixel may reach over ignored ones (unknown or novel classes), whose
+    appearance it then replaces too (the shipped network was trained so).
 
     color: (H, W, 3) float32 in [0, 1]; targets: (H, W) uint8.
     """
