@@ -15,6 +15,7 @@ Times are milliseconds of ``time.perf_counter``; a frame's time is the recorder'
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 from collections.abc import Mapping, Sequence
@@ -32,7 +33,14 @@ _IMPORTED = time.perf_counter()
 
 def process_start() -> float:
     """``time.perf_counter()`` value of this process's start (Linux: from /proc; elsewhere the
-    time this module was first imported, which the CLI does first)."""
+    time this module was first imported, which the CLI does first). Computed once per process:
+    /proc's uptime has 10 ms steps, so fresh estimates differ by a tick from call to call."""
+    return _process_start(os.getpid())
+
+
+@functools.cache
+def _process_start(pid: int) -> float:
+    """``process_start`` of process ``pid`` (the caller's; the key keeps a forked child's own)."""
     try:
         with open("/proc/self/stat", encoding="ascii") as f:
             fields = f.read().rsplit(")", 1)[1].split()

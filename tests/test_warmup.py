@@ -43,6 +43,8 @@ def test_process_start_is_before_now() -> None:
 
     age = time.perf_counter() - process_start()
     assert 0 < age < 3600  # this pytest process started a while ago, not in the future
+    # one value per process: /proc/uptime's 10 ms steps made fresh estimates flicker
+    assert all(process_start() == process_start() for _ in range(200))
 
 
 def test_recording_carries_the_median_and_warm_up(tmp_path: Path, capsys) -> None:
