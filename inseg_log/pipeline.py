@@ -443,11 +443,7 @@ class Pipeline:
         """Run one stage on one frame (in a worker), then record it (``_on_done``)."""
         run, error = None, None
         try:
-            prepared = job.prepared.pop(stage.name, None)
-            if prepared is None:
-                run = self._run_stage(stage, job.frame, view)
-            else:
-                run = self._run_stage(stage, job.frame, view, prepared)
+            run = self._run_stage(stage, job.frame, view, job.prepared.pop(stage.name, None))
             if job.capture_states and stage.stateful:  # before it can start the next frame
                 job.states[stage.name] = stage_state(stage)
         except BaseException as exc:
@@ -488,9 +484,11 @@ class Pipeline:
     ) -> StageRun:
         """One step; with ``prepared`` (``Stage.prepare``'s value and its wall and CPU ms,
         counted in the stage's time) the stage finishes from it (``Stage.step_prepared``)."""
+        if prepared is not None and prepared[0] is _UNPREPARED:
+            prepared = None  # the prepare failed: the step meets the error itself
         wall0, cpu0 = time.perf_counter(), time.thread_time()
         try:
-            if prepared is not None and prepared[0] is not _UNPREPARED:
+            if prepared is not None:
                 outputs = stage.step_prepared(frame, view, prepared[0])  # type: ignore[attr-defined]
             else:
                 outputs = stage.step(frame, view)
@@ -498,7 +496,7 @@ class Pipeline:
             raise FrameSkipped(stage.name, str(exc).splitlines()[0] if str(exc) else "") from exc
         cpu_ms = (time.thread_time() - cpu0) * 1e3
         wall_ms = (time.perf_counter() - wall0) * 1e3
-        if prepared is not None and prepared[0] is not _UNPREPARED:
+        if prepared is not None:
             wall_ms, cpu_ms = wall_ms + prepared[1], cpu_ms + prepared[2]
         declared = {c.topic for c in stage.outputs}
         unknown = set(outputs) - declared

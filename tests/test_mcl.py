@@ -7,7 +7,6 @@ import pytest
 from inseg_log.algorithms.mcl import (
     ClusterTracker,
     MclConfig,
-    cluster_image,
     cluster_image_u16,
     cluster_segments,
     entropy_weights,
@@ -168,9 +167,8 @@ def test_tracker_split_gives_the_larger_part_the_old_id_and_restores() -> None:
 
 
 def test_cluster_image() -> None:
-    rendered = np.array([[0, 3, 3], [5, 7, 0]])
-    out = cluster_image(rendered, labels=np.array([3, 5, 9]), cluster_ids=np.array([2, 4, 1]))
-    assert out.dtype == np.int32
+    rendered = np.array([[0, 3, 3], [5, 7, 0]], dtype=np.uint16)
+    out = cluster_image_u16(rendered, labels=np.array([3, 5, 9]), cluster_ids=np.array([2, 4, 1]))
     np.testing.assert_array_equal(out, [[0, 2, 2], [4, 0, 0]])  # 7 is unmapped -> 0
 
 
@@ -203,5 +201,5 @@ def test_bad_input_raises() -> None:
     with pytest.raises(ValueError, match="unique"):
         ClusterTracker().update(np.array([1, 1]), np.array([0, 0]))
     with pytest.raises(ValueError, match=">= 0"):
-        cluster_image(np.array([[-1]]), np.array([1]), np.array([1]))
+        cluster_image_u16(np.array([[1]], np.uint16), np.array([-1]), np.array([1]))
     assert markov_cluster(np.zeros((0, 0))).n_clusters == 0

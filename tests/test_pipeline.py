@@ -38,6 +38,14 @@ def _run(config, frames: int = 5) -> list[dict[str, bytes]]:
     return out
 
 
+
+def _submit_all(pipeline: Pipeline, frames: list) -> list:
+    """Submit every source frame at once (they all run in flight); returns the jobs."""
+    return [
+        pipeline.submit(FrameContext(f.index, f.timestamp_ns), frame_messages(f, "16UC1"))
+        for f in frames
+    ]
+
 def test_concurrent_schedule_gives_the_sequential_outputs() -> None:
     sequential = _run(make_config(("recorder.concurrent=false",)))
     concurrent = _run(
@@ -124,9 +132,9 @@ def test_frames_in_flight_overlap_and_give_the_frame_by_frame_outputs(
     spans: list[tuple[str, int, float, float]] = []
     original = Pipeline._run_stage
 
-    def timed(self, stage, frame, view):
+    def timed(self, stage, frame, view, prepared=None):
         t0 = time.perf_counter()
-        run = original(self, stage, frame, view)
+        run = original(self, stage, frame, view, prepared)
         spans.append((stage.name, frame.index, t0, time.perf_counter()))
         return run
 
@@ -170,10 +178,7 @@ def test_a_failed_frame_discards_the_frames_behind_it() -> None:
     )
     frames = list(TinySource(3))
     with Pipeline(table, config) as pipeline:
-        jobs = [
-            pipeline.submit(FrameContext(f.index, f.timestamp_ns), frame_messages(f, "16UC1"))
-            for f in frames
-        ]
+        jobs = _submit_all(pipeline, frames)
         assert pipeline.result(jobs[0]).frame.index == 0
         with pytest.raises(FrameSkipped, match="picky"):
             pipeline.result(jobs[1])
@@ -307,10 +312,7 @@ def test_a_failing_prepare_leaves_the_error_to_the_step() -> None:
         )
         frames = list(TinySource(3))
         with Pipeline(PREPARED_TABLE, config, prepare_ahead=True) as pipeline:
-            jobs = [
-                pipeline.submit(FrameContext(f.index, f.timestamp_ns), frame_messages(f, "16UC1"))
-                for f in frames
-            ]
+            jobs = _submit_all(pipeline, frames)
             assert pipeline.result(jobs[0]).frame.index == 0
             with pytest.raises(FrameSkipped, match="prepared"):
                 pipeline.result(jobs[1])

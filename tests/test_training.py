@@ -192,10 +192,11 @@ def test_augment_anomalies_and_the_training_loss_with_outlier_exposure(data_root
     assert outlier.any()
     expected = masked_cross_entropy(logits, targets.masked_fill(outlier, IGNORE_INDEX)) + (
         0.3 * uniform_cross_entropy(logits, outlier))  # fmt: skip
-    assert float(training_loss(logits, targets, None, config)) == pytest.approx(float(expected))
+    assert float(training_loss(logits, targets, None, config.oe_weight)) == pytest.approx(
+        float(expected))  # fmt: skip
     assert images.shape[1] == 3
     clean = targets.masked_fill(outlier, IGNORE_INDEX)
-    assert float(training_loss(logits, clean, None, AugmentConfig())) == pytest.approx(
+    assert float(training_loss(logits, clean, None)) == pytest.approx(
         float(masked_cross_entropy(logits, clean)))  # fmt: skip
     result = train(_config(data_root, epochs=1, augment=config), progress=False)
     assert np.isfinite(result.metrics[-1].train_loss)

@@ -1401,33 +1401,6 @@ class ClusterTracker:
         self._next_id = int(np.asarray(snapshot["next_id"]).reshape(-1)[0])
 
 
-def cluster_image(rendered: np.ndarray, labels: np.ndarray, cluster_ids: np.ndarray) -> np.ndarray:
-    """Per-pixel cluster ids from a rendered label image through a lookup table.
-
-    Args:
-        rendered: (H, W) int segment labels, 0 = none, >= 0.
-        labels: (L,) int segment labels of the mapping.
-        cluster_ids: (L,) int cluster id of each label.
-
-    Returns:
-        (H, W) int32 cluster ids; 0 where the pixel has no label or its label is not mapped.
-    """
-    r = np.asarray(rendered)
-    labels = np.asarray(labels, dtype=np.int64)
-    cluster_ids = np.asarray(cluster_ids)
-    if r.ndim != 2 or not np.issubdtype(r.dtype, np.integer):
-        raise ValueError(f"rendered must be a 2-D integer image, got {r.dtype} {r.shape}")
-    if labels.shape != cluster_ids.shape or labels.ndim != 1:
-        raise ValueError("labels and cluster_ids must be equal-length 1-D arrays")
-    if (r.size and r.min() < 0) or (labels.size and labels.min() < 0):
-        raise ValueError("labels must be >= 0")
-    size = max(int(r.max(initial=0)), int(labels.max(initial=0))) + 1
-    lut = np.zeros(size, dtype=np.int32)
-    lut[labels] = cluster_ids
-    lut[0] = 0
-    return lut[r]
-
-
 @numba.njit(cache=True, nogil=True)
 def _gather_u16(lut: np.ndarray, image: np.ndarray) -> np.ndarray:
     """out[y, x] = lut[image[y, x]] for a (H, W) uint16 image and a uint16 lut."""
@@ -1441,9 +1414,9 @@ def _gather_u16(lut: np.ndarray, image: np.ndarray) -> np.ndarray:
 def cluster_image_u16(
     rendered: np.ndarray, labels: np.ndarray, cluster_ids: np.ndarray
 ) -> np.ndarray:
-    """:func:`cluster_image` of a uint16 rendered image as the uint16 image a 16UC1 message
-    holds (one pass, no int32 intermediate); ValueError when a pixel's id exceeds 65535 (ids of
-    labels not on the image may).
+    """Per-pixel cluster ids of a uint16 rendered label image through a lookup table, as the
+    uint16 image a 16UC1 message holds (one pass); ValueError when a pixel's id exceeds 65535
+    (ids of labels not on the image may).
 
     Args:
         rendered: (H, W) uint16 segment labels, 0 = none.

@@ -49,17 +49,19 @@ class ClusterStage(Stage):
         self._caches: list[DistanceCache] = [DistanceCache()]
         self._lock = threading.Lock()
 
-    def prepare(self, frame: FrameContext, inputs: Mapping[str, Any]) -> MclResult:
-        """The pure part of the step: distances, graph and Markov clustering of this frame's
-        features (no tracker state; may run for several frames at once, see
-        ``inseg_log.pipeline.has_prepare``)."""
+    def prepare(
+        self, frame: FrameContext, inputs: Mapping[str, Any]
+    ) -> tuple[np.ndarray, MclResult]:
+        """The pure part of the step: the segment labels (L,) int64 and the distances, graph
+        and Markov clustering of this frame's features (no tracker state; may run for several
+        frames at once, see ``inseg_log.pipeline.has_prepare``)."""
         features = inputs[SEGMENTS]
         labels = unpack_array(features.labels).astype(np.int64)
         shape = unpack_array(features.shape) if features.HasField("shape") else None
         with self._lock:
             cache = self._caches.pop() if self._caches else DistanceCache()
         try:
-            return cluster_segments(
+            return labels, cluster_segments(
                 unpack_array(features.cnn),
                 unpack_array(features.geo),
                 unpack_array(features.entropy),
@@ -76,10 +78,10 @@ class ClusterStage(Stage):
         return self.step_prepared(frame, inputs, self.prepare(frame, inputs))
 
     def step_prepared(
-        self, frame: FrameContext, inputs: Mapping[str, Any], result: MclResult
+        self, frame: FrameContext, inputs: Mapping[str, Any], prepared: tuple[np.ndarray, MclResult]
     ) -> dict[str, Any]:
         """The step from :meth:`prepare`'s result: stable ids (the state), image, messages."""
-        labels = unpack_array(inputs[SEGMENTS].labels).astype(np.int64)
+        labels, result = prepared
         ids = self.tracker.update(labels, result.assignment)
         image = cluster_image_u16(unpack_image(inputs[RENDERED]), labels, ids)  # 16UC1 R
         return {

@@ -38,6 +38,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from inseg_log.classes import CLASS_ID, CLASS_NAMES, TRAINED_CLASSES
+from inseg_log.training.augment import DomainRandomConfig, paste_anomalies
 
 #: Target value of pixels the loss ignores (novel classes and unknown).
 IGNORE_INDEX = 255
@@ -257,6 +258,10 @@ def read_labelled_geometry(
     return frame_geometry(depth, k)
 
 
+#: The anomalies' sizes and count (``DomainRandomConfig.anomalies``) of the shipped recipe.
+_ANOMALY_SHAPES = DomainRandomConfig()
+
+
 class AugmentConfig(BaseModel):
     """Photometric and flip augmentation of training frames."""
 
@@ -339,11 +344,9 @@ def augment_rgbd(
     out = ((out - mean) * contrast + mean) * (gain * channel.astype(np.float32))
     out = np.clip(out, 0.0, 255.0)
     if config.p_anomaly > 0 and rng.random() < config.p_anomaly:
-        from inseg_log.training.augment import DomainRandomConfig, paste_anomalies
-
         unit = out / np.float32(255.0)
         targets = np.array(targets)  # a writable copy (targets may be a flipped view)
-        paste_anomalies(unit, targets, DomainRandomConfig(), rng)
+        paste_anomalies(unit, targets, _ANOMALY_SHAPES, rng)
         out = unit * np.float32(255.0)
     return out, np.ascontiguousarray(targets), geometry
 

@@ -47,8 +47,6 @@ from inseg_log.algorithms.unet import (
 )
 from inseg_log.classes import TRAINED_CLASSES
 from inseg_log.training.augment import (
-    IGNORE,
-    OUTLIER,
     DomainRandomConfig,
     TextureBank,
     randomize_depth,
@@ -60,8 +58,7 @@ from inseg_log.training.train import (
     confusion_matrix,
     inverse_sqrt_weights,
     iou_per_class,
-    masked_cross_entropy,
-    uniform_cross_entropy,
+    training_loss,
 )
 
 
@@ -308,10 +305,7 @@ def main(argv: list[str] | None = None) -> int:
             targets.append(t)
         x, t = _batch(images, targets)
         logits, _ = model(x)
-        outlier = t == OUTLIER
-        loss = masked_cross_entropy(logits, t.masked_fill(outlier, IGNORE), weight)
-        if args.p_anomaly > 0:
-            loss = loss + args.oe_weight * uniform_cross_entropy(logits, outlier)
+        loss = training_loss(logits, t, weight, args.oe_weight if args.p_anomaly > 0 else 0.0)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()

@@ -213,16 +213,17 @@ def training_loss(
     logits: torch.Tensor,
     targets: torch.Tensor,
     weight: torch.Tensor | None,
-    augment: AugmentConfig,
+    oe_weight: float = 0.0,
 ) -> torch.Tensor:
-    """Weighted cross-entropy on labelled pixels, plus (with ``augment.p_anomaly``) the
-    outlier-exposure term on the anomaly pixels (targets ``augment.OUTLIER``)."""
+    """Weighted cross-entropy on labelled pixels, plus (``oe_weight`` > 0) ``oe_weight`` x the
+    outlier-exposure term on the anomaly pixels (targets ``augment.OUTLIER``, which the
+    cross-entropy ignores). The loss of ``inseg-log train`` and of the shipped recipe."""
     from inseg_log.training.augment import OUTLIER
 
     outlier = targets == OUTLIER
     loss = masked_cross_entropy(logits, targets.masked_fill(outlier, IGNORE_INDEX), weight)
-    if augment.p_anomaly > 0:
-        loss = loss + augment.oe_weight * uniform_cross_entropy(logits, outlier)
+    if oe_weight > 0:
+        loss = loss + oe_weight * uniform_cross_entropy(logits, outlier)
     return loss
 
 
@@ -396,6 +397,7 @@ def train(
         data["train"]["class_pixels"] = dict(zip(TRAINED_CLASSES, counts.tolist(), strict=True))
         data["class_weights"] = dict(zip(TRAINED_CLASSES, weights.tolist(), strict=True))
         weight = torch.from_numpy(weights).to(device)
+    oe_weight = config.augment.oe_weight if config.augment.p_anomaly > 0 else 0.0
     total_steps = steps * config.epochs
 
     threads_before = torch.get_num_threads()
@@ -457,7 +459,7 @@ def train(
                     indices = order[step * config.batch_size : (step + 1) * config.batch_size]
                     images, targets = _load_batch(train_set, indices, epoch, device)
                     logits, _ = model(images)
-                    loss = training_loss(logits, targets, weight, config.augment)
+                    loss = training_loss(logits, targets, weight, oe_weight)
                     optimiser.zero_grad(set_to_none=True)
                     loss.backward()
                     optimiser.step()
