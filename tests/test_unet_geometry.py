@@ -105,11 +105,11 @@ def test_network_input_needs_geometry_of_the_frame_size() -> None:
     assert network_input(color, None, TINY).shape == (3, H, W)
 
 
-def _geometry_checkpoint(path: Path, seed: int = 2) -> Path:
+def _geometry_checkpoint(path: Path, seed: int = 2, mode: str = "normal_depth") -> Path:
     from inseg_log.training.train import TrainConfig, save_checkpoint
 
     torch.manual_seed(seed)
-    model = UNet(TINY.model_copy(update={"geometry": "normal_depth"}))
+    model = UNet(TINY.model_copy(update={"geometry": mode}))
     with torch.no_grad():  # non-zero geometry weights, so the inputs matter
         model.encoder[0][0].weight[:, 3:] = torch.randn_like(model.encoder[0][0].weight[:, 3:])
     save_checkpoint(path, model, TrainConfig(train_dirs=(path.parent,)), {"note": "t"}, [])
@@ -220,7 +220,8 @@ def test_train_fine_tunes_a_geometry_checkpoint(tmp_path: Path) -> None:
     assert model.config.in_channels == 7
 
 
-def test_unet_stage_feeds_the_surface_maps(tmp_path: Path) -> None:
+@pytest.mark.parametrize("mode", ["normal_depth", "gravity"])
+def test_unet_stage_feeds_the_surface_maps(tmp_path: Path, mode: str) -> None:
     """The stage's prediction equals the network run on geometry computed independently from
     the frame's depth."""
     from inseg_log.camera import frame_messages
@@ -231,7 +232,7 @@ def test_unet_stage_feeds_the_surface_maps(tmp_path: Path) -> None:
     from inseg_log.stages.surface import SurfaceStage
     from inseg_log.stages.unet import PREDICTION, TRAINED_CLASS_IDS, UNetStage
 
-    path = _geometry_checkpoint(tmp_path / "g.pt")
+    path = _geometry_checkpoint(tmp_path / "g.pt", mode=mode)
     table = (SurfaceStage, UNetStage)
     config = build_config(
         overrides=(f"unet.checkpoint={path}", "unet.runtime=torch", f"camera.width={W}",
@@ -247,7 +248,8 @@ def test_unet_stage_feeds_the_surface_maps(tmp_path: Path) -> None:
     msg = result.runs["unet"].outputs[PREDICTION]
     got = np.frombuffer(msg.data, np.uint8).reshape(H, W)
     network = SegmentationNetwork.from_checkpoint(path, "cpu")
-    geo = frame_geometry(frame.depth, frame.intrinsics.matrix())
+    geo = frame_geometry(frame.depth, frame.intrinsics.matrix(), mode)
+    assert geo.shape[2] == (4 if mode == "normal_depth" else 5)
     probs, _ = network.predict(frame.color, False, geo)
     assert (TRAINED_CLASS_IDS[probs.argmax(0)] == got).mean() > 0.999
 

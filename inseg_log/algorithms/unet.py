@@ -57,7 +57,7 @@ CHECKPOINT_FORMAT = 1
 _IMAGENET_MEAN_255 = (0.485 * 255.0, 0.456 * 255.0, 0.406 * 255.0)
 _IMAGENET_STD_255 = (0.229 * 255.0, 0.224 * 255.0, 0.225 * 255.0)
 #: Input channels each ``UNetConfig.geometry`` adds after RGB.
-GEOMETRY_CHANNELS = {"none": 0, "normal_depth": 4}
+GEOMETRY_CHANNELS = {"none": 0, "normal_depth": 4, "gravity": 5}
 #: Depth (m) is divided by this for the network input (indoor depth is 0.5-5 m).
 DEPTH_SCALE_M = 4.0
 
@@ -109,6 +109,21 @@ def geometry_input(normal: np.ndarray, depth: np.ndarray, valid: np.ndarray) -> 
     return out
 
 
+def network_geometry(
+    mode: str, normal: np.ndarray, vertex: np.ndarray, valid: np.ndarray
+) -> np.ndarray:
+    """The (H, W, ``GEOMETRY_CHANNELS[mode]``) float32 geometry inputs of one frame from its
+    (H, W, 3) camera-frame normals and points (m) and (H, W) validity: ``geometry_input`` for
+    ``normal_depth``, ``gravity.gravity_geometry`` for ``gravity``."""
+    if mode == "normal_depth":
+        return geometry_input(normal, vertex[..., 2], valid)
+    if mode == "gravity":
+        from inseg_log.algorithms.gravity import gravity_geometry
+
+        return gravity_geometry(normal, vertex, valid, DEPTH_SCALE_M)
+    raise ValueError(f"no geometry inputs named {mode!r}")
+
+
 class UNetConfig(BaseModel):
     """Architecture of the segmentation U-Net."""
 
@@ -127,10 +142,13 @@ class UNetConfig(BaseModel):
     feature_dim: int = Field(
         default=64, gt=0, description="Channels S of the deep feature map (paper: 64)."
     )
-    geometry: Literal["none", "normal_depth"] = Field(
+    geometry: Literal["none", "normal_depth", "gravity"] = Field(
         default="none",
         description="extra inputs after RGB: 'normal_depth' = camera-frame normal (3) and "
-        "depth / DEPTH_SCALE_M (1), zeros where the depth is missing (see geometry_input)",
+        "depth / DEPTH_SCALE_M (1), zeros where the depth is missing (see geometry_input); "
+        "'gravity' = the normal in a gravity-aligned frame estimated from the frame's normals "
+        "(3), depth / DEPTH_SCALE_M and height above the floor / 3 m (see "
+        "gravity.gravity_geometry)",
     )
 
     @field_validator("channels")
@@ -399,18 +417,21 @@ def network_input(color: np.ndarray, geometry: np.ndarray | None, config: UNetCo
 
 
 def add_geometry_inputs(model: UNet, geometry: str = "normal_depth") -> UNet:
-    """A copy of an RGB ``model`` with ``geometry`` input channels whose stem weights are zero,
-    so it computes exactly what ``model`` computes until it is trained (fine-tuning start)."""
-    if model.config.geometry != "none":
-        raise ValueError(f"the network already has {model.config.geometry} inputs")
+    """A copy of ``model`` with ``geometry`` input channels, fine-tuning's start: an RGB network
+    gets zero stem weights for every geometry channel, so it computes exactly what ``model``
+    computes until it is trained; a ``normal_depth`` network becoming ``gravity`` keeps its
+    normal and depth weights (a level camera's gravity-frame normal is its camera-frame one)
+    and gets zero weights for the height."""
+    have = model.config.geometry
+    if have == geometry or (have != "none" and (have, geometry) != ("normal_depth", "gravity")):
+        raise ValueError(f"the network already has {have} inputs, cannot add {geometry}")
     config = model.config.model_copy(update={"geometry": geometry})
     out = UNet(config)
     state = {k: v.clone() for k, v in model.state_dict().items()}
     key = "encoder.0.0.weight"
     weight = state[key]
-    extra = torch.zeros(
-        (weight.shape[0], config.geometry_channels, *tuple(weight.shape[2:])), dtype=weight.dtype
-    )
+    added = config.in_channels - model.config.in_channels
+    extra = torch.zeros((weight.shape[0], added, *tuple(weight.shape[2:])), dtype=weight.dtype)
     state[key] = torch.cat([weight, extra], dim=1)
     out.load_state_dict(state)
     return out.train(model.training)

@@ -78,7 +78,7 @@ class UNetRuntime(Protocol):
 
     @property
     def geometry(self) -> str:
-        """The network's geometry inputs (``UNetConfig.geometry``): "none" or "normal_depth"."""
+        """The network's geometry inputs (``UNetConfig.geometry``)."""
         ...
 
     def predict(
@@ -190,7 +190,9 @@ def calibration_inputs(model: UNet, height: int, width: int) -> list[np.ndarray]
             frame = source.frame(k * 150 // per_room)
             geometry = None
             if model.config.geometry != "none":
-                geometry = frame_geometry(frame.depth, frame.intrinsics.matrix())
+                geometry = frame_geometry(
+                    frame.depth, frame.intrinsics.matrix(), model.config.geometry
+                )
             out.append(network_input(frame.color, geometry, model.config)[None])
     return out[:CALIBRATION_FRAMES]
 

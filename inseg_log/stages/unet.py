@@ -18,7 +18,7 @@ import numpy as np
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from pydantic import Field
 
-from inseg_log.algorithms.unet import class_argmax, geometry_input
+from inseg_log.algorithms.unet import class_argmax, network_geometry
 from inseg_log.arrays import header, pack_array, pack_image
 from inseg_log.camera import COLOR, color_of
 from inseg_log.classes import CLASS_ID, TRAINED_CLASSES
@@ -152,7 +152,7 @@ class UNetStage(Stage):
                     "stage, which this run does not include"
                 )
             vertex, normal, valid = surface_arrays(inputs[MAPS])
-            geometry = geometry_input(normal, vertex[..., 2], valid)
+            geometry = network_geometry(self.network.geometry, normal, vertex, valid)
         probs, features = self.network.predict(
             np.array(color_of(inputs)), self.config.full_resolution_features, geometry
         )

@@ -240,9 +240,9 @@ def _read_source_frame(
 
 
 def read_labelled_geometry(
-    frame: LabelledFrame | SourceFrame, width: int, height: int
+    frame: LabelledFrame | SourceFrame, width: int, height: int, mode: str = "normal_depth"
 ) -> np.ndarray:
-    """(height, width, 4) float32 ``normal_depth`` network inputs of one frame (its depth and
+    """(height, width, G) float32 ``mode`` network inputs of one frame (its depth and
     intrinsics, see ``inseg_log.training.geometry``); ValueError (one line) without depth."""
     from inseg_log.training.geometry import frame_geometry, read_depth_file
 
@@ -253,9 +253,9 @@ def read_labelled_geometry(
             data = open_reader(frame.spec, width, height).frame(frame.index)
         except SourceError as exc:
             raise ValueError(str(exc)) from None
-        return frame_geometry(data.depth, data.intrinsics.matrix())
+        return frame_geometry(data.depth, data.intrinsics.matrix(), mode)
     depth, k = read_depth_file(frame.color, width, height)
-    return frame_geometry(depth, k)
+    return frame_geometry(depth, k, mode)
 
 
 #: The anomalies' sizes and count (``DomainRandomConfig.anomalies``) of the shipped recipe.
@@ -355,8 +355,9 @@ class LabelledFrameDataset:
     """Indexable labelled frames producing network-ready arrays.
 
     ``dataset[i]`` (or ``dataset.item(i, epoch)``) returns ``(image (C, h, w) float32, targets
-    (h, w) int64)``: RGB in [0, 255] (C = 3), followed with ``geometry=True`` by the frame's
-    ``normal_depth`` channels (C = 7, from its depth and intrinsics). With ``augment=None``
+    (h, w) int64)``: RGB in [0, 255] (C = 3), followed with ``geometry`` set by the frame's
+    geometry channels (``True`` or ``"normal_depth"``: C = 7; ``"gravity"``: C = 8; from its
+    depth and intrinsics). With ``augment=None``
     frames are returned unchanged at ``width`` x ``height``; otherwise augmented with a
     generator seeded by (seed, epoch, i).
     """
@@ -369,7 +370,7 @@ class LabelledFrameDataset:
         augment_config: AugmentConfig | None = None,
         crop: tuple[int, int] | None = None,
         seed: int = 0,
-        geometry: bool = False,
+        geometry: bool | str = False,
     ) -> None:
         if not frames:
             raise ValueError("dataset has no labelled frames")
@@ -378,6 +379,8 @@ class LabelledFrameDataset:
         self.augment_config = augment_config
         self.crop = crop
         self.seed = seed
+        if isinstance(geometry, bool):
+            geometry = "normal_depth" if geometry else "none"
         self.geometry = geometry
 
     def __len__(self) -> int:
@@ -390,7 +393,11 @@ class LabelledFrameDataset:
         """Frame ``index`` as augmented in ``epoch`` (see class docstring for shapes)."""
         frame = self.frames[index]
         color, targets = read_labelled_frame(frame, self.width, self.height)
-        geometry = read_labelled_geometry(frame, self.width, self.height) if self.geometry else None
+        geometry = (
+            read_labelled_geometry(frame, self.width, self.height, self.geometry)
+            if self.geometry != "none"
+            else None
+        )
         if self.augment_config is None:
             image = color.astype(np.float32)
         else:

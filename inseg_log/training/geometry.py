@@ -13,18 +13,21 @@ import cv2
 import numpy as np
 
 from inseg_log.algorithms.slam_icp import vertex_normal_maps
-from inseg_log.algorithms.unet import geometry_input
+from inseg_log.algorithms.unet import GEOMETRY_CHANNELS, network_geometry
 
 
-def frame_geometry(depth: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """(H, W, 4) float32 ``geometry_input`` channels of a (H, W) depth map in metres (0 =
-    missing) seen through the (3, 3) camera matrix ``k`` (pixels)."""
+def frame_geometry(depth: np.ndarray, k: np.ndarray, mode: str = "normal_depth") -> np.ndarray:
+    """(H, W, G) float32 ``unet.network_geometry`` channels (G = ``GEOMETRY_CHANNELS[mode]``:
+    4 for ``normal_depth``, 5 for ``gravity``) of a (H, W) depth map in metres (0 = missing)
+    seen through the (3, 3) camera matrix ``k`` (pixels)."""
+    if GEOMETRY_CHANNELS.get(mode, 0) == 0:
+        raise ValueError(f"no geometry inputs named {mode!r}")
     from inseg_log.stages.surface import SurfaceConfig
 
     cfg = SurfaceConfig()
     depth = np.where((depth >= cfg.depth_min) & (depth <= cfg.depth_max), depth, 0)
     vertex, normal, valid = vertex_normal_maps(depth.astype(np.float32), k, cfg.max_rel_jump)
-    return geometry_input(normal, vertex[..., 2], valid)
+    return network_geometry(mode, normal, vertex, valid)
 
 
 def read_depth_file(color_path: Path, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
@@ -56,8 +59,9 @@ def read_depth_file(color_path: Path, width: int, height: int) -> tuple[np.ndarr
 def crop_flip(
     geometry: np.ndarray, y0: int, x0: int, height: int, width: int, flip: bool
 ) -> np.ndarray:
-    """The (height, width, 4) crop of geometry channels at (y0, x0), mirrored left-right when
-    ``flip`` (which negates the normal's x: the camera frame's x axis points right)."""
+    """The (height, width, G) crop of geometry channels at (y0, x0), mirrored left-right when
+    ``flip`` (which negates the normal's first component: the camera frame's x axis, and the
+    gravity frame's levelled x, point right)."""
     out = geometry[y0 : y0 + height, x0 : x0 + width]
     if flip:
         out = out[:, ::-1].copy()

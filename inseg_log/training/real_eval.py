@@ -111,7 +111,9 @@ def evaluate(folders: list[Path], checkpoint: Path, width: int = 320, height: in
             gt = resize_nearest(gt, width, height)
             geometry = None
             if model.config.geometry != "none":
-                geometry = frame_geometry(*read_depth_file(color_path, width, height))
+                geometry = frame_geometry(
+                    *read_depth_file(color_path, width, height), model.config.geometry
+                )
             x = torch.from_numpy(network_input(color, geometry, model.config))[None]
             with torch.inference_mode():
                 logits = model(x)[0][0].permute(1, 2, 0).numpy()

@@ -14,14 +14,17 @@ Usage::
 
     python -m inseg_log.training.recipe --train /tmp/train --val /tmp/val -o unet.pt \
         --steps 1600 [--init inseg_log/assets/unet_synthetic.pt] [--textures DIR] \
-        [--geometry normal_depth]
+        [--geometry normal_depth|gravity]
 
 With ``--geometry normal_depth`` the network also sees each pixel's camera-frame normal and depth
 (``unet.geometry_input``, computed from the rendered depth exactly as the pipeline's surface
 stage computes it); an RGB ``--init`` checkpoint gets zero-initialised geometry weights
 (``unet.add_geometry_inputs``). Training depth gets real-sensor noise and holes
 (``augment.randomize_depth``, share ``--p-depth-noise``) and a global scale drawn log-uniformly
-in ``--depth-scale`` (synthetic rooms are smaller than real ones).
+in ``--depth-scale`` (synthetic rooms are smaller than real ones). ``--geometry gravity`` gives the
+normal in a gravity-aligned frame estimated from the frame's own normals and the height above the
+floor instead (``gravity.gravity_geometry``); a ``normal_depth`` ``--init`` keeps its weights and
+gets a zero-initialised height channel.
 """
 
 from __future__ import annotations
@@ -97,7 +100,7 @@ def validation_sets(
     frames: list[Path],
     bank: TextureBank | None,
     config: DomainRandomConfig,
-    geometry: bool = False,
+    geometry: str = "none",
 ) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
     """``clean`` (as rendered) and ``dr`` (randomised with seeds (999, i), full frame; depth
     noise and holes too) sets of (network input (H, W, C), targets) items."""
@@ -106,10 +109,11 @@ def validation_sets(
         color, targets, inst = read_frame(path)
         rng = np.random.default_rng([999, i])
         geo = geo_dr = None
-        if geometry:
+        if geometry != "none":
             depth, k = read_depth_file(path, *color.shape[1::-1])
-            geo = frame_geometry(depth, k)
-            geo_dr = frame_geometry(randomize_depth(depth, np.random.default_rng([998, i])), k)
+            geo = frame_geometry(depth, k, geometry)
+            noisy = randomize_depth(depth, np.random.default_rng([998, i]))
+            geo_dr = frame_geometry(noisy, k, geometry)
         clean.append((network_item(color, geo), targets))
         c, t, g = randomize_rgbd(color, targets, inst, geo_dr, rng, config, None, bank)
         dr.append((network_item(c, g), t))
@@ -193,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--p-rendered", type=float, default=0.0,
                    help="share of crops that keep their rendered appearance (see augment.py)")
-    p.add_argument("--geometry", choices=("none", "normal_depth"), default=None,
+    p.add_argument("--geometry", choices=("none", "normal_depth", "gravity"), default=None,
                    help="network geometry inputs (default: those of --init, else none)")
     p.add_argument("--p-depth-noise", type=float, default=0.7,
                    help="share of training crops whose depth gets sensor noise and holes")
@@ -209,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.calibrate_only:
         bank = TextureBank.from_folder(args.textures) if args.textures else None
-        geometry = load_checkpoint(args.output)[0].config.geometry != "none"
+        geometry = load_checkpoint(args.output)[0].config.geometry
         val = validation_sets(list_frames(args.val)[:: args.val_stride], bank,
                               DomainRandomConfig(), geometry)
         print(f"temperature {calibrate(args.output, val):.3f}")
@@ -240,13 +244,16 @@ def main(argv: list[str] | None = None) -> int:
         init_info = {"sha256": file_sha256(args.init), "data": init_ckpt.get("data"),
                      "train_config": init_ckpt.get("train_config")}  # fmt: skip
         if args.geometry not in (None, model.config.geometry):
-            if model.config.geometry != "none":
-                raise SystemExit(f"--init has {model.config.geometry} inputs, not {args.geometry}")
-            model = add_geometry_inputs(model, args.geometry).train()
+            try:
+                model = add_geometry_inputs(model, args.geometry).train()
+            except ValueError:
+                raise SystemExit(
+                    f"--init has {model.config.geometry} inputs, not {args.geometry}"
+                ) from None
     else:
         model = UNet(UNetConfig(geometry=args.geometry or "none"))
     use_geometry = model.config.geometry != "none"
-    val = validation_sets(val_frames, bank, config, use_geometry)
+    val = validation_sets(val_frames, bank, config, model.config.geometry)
     model = model.to(memory_format=torch.channels_last)
     optimiser = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
     warmup = max(1, args.steps // 20)
@@ -297,8 +304,9 @@ def main(argv: list[str] | None = None) -> int:
                 depth, kmat = read_depth_file(train_frames[index], *color.shape[1::-1])
                 if rng.random() < args.p_depth_noise:
                     depth = randomize_depth(depth, rng)
-                geo = frame_geometry(depth, kmat)
-                geo[..., 3] *= np.float32(np.exp(rng.uniform(*np.log(args.depth_scale))))
+                geo = frame_geometry(depth, kmat, model.config.geometry)
+                # depth and height (gravity) scale together: the room seen larger or smaller
+                geo[..., 3:] *= np.float32(np.exp(rng.uniform(*np.log(args.depth_scale))))
             c, t, g = randomize_rgbd(color, tg, inst, geo, rng, train_config, tuple(args.crop),
                                      bank)  # fmt: skip
             images.append(network_item(c, g))

@@ -367,7 +367,7 @@ def train(
     crop = None
     if config.crop_width is not None and config.crop_height is not None:
         crop = (config.crop_width, config.crop_height)
-    geometry = _network_geometry(config) != "none"
+    geometry = _network_geometry(config)
     train_set = LabelledFrameDataset(
         train_frames, config.width, config.height, config.augment, crop, config.seed, geometry
     )
