@@ -12,6 +12,7 @@ Camera frame: x right, y down, z forward (``slam_icp.vertex_normal_maps``).
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 #: Camera-frame "up" of a level camera, the estimate's starting point and prior.
@@ -105,15 +106,36 @@ def gravity_geometry(
             f"{vertex.shape}, {valid.shape}"
         )
     axes = gravity_axes(estimate_up(normal, valid)).astype(np.float32)
-    out = np.empty((*valid.shape, 5), np.float32)
-    out[..., :3] = normal @ axes.T
-    out[..., 3] = vertex[..., 2] * np.float32(1.0 / depth_scale_m)
-    height = vertex @ -axes[1]
-    sample = height[::2, ::2][valid[::2, ::2]]
-    if sample.size == 0:
-        sample = height[valid]
-    if sample.size:
-        floor = np.percentile(sample, _FLOOR_PERCENTILE)
-        out[..., 4] = (height - np.float32(floor)) * np.float32(1.0 / HEIGHT_SCALE_M)
-    out[~valid] = 0.0
+    sample = vertex[::2, ::2][valid[::2, ::2]]
+    if len(sample) == 0:
+        sample = vertex[valid]
+    floor = float(np.percentile(sample @ -axes[1], _FLOOR_PERCENTILE)) if len(sample) else 0.0
+    return _gravity_channels(normal, vertex, valid, axes, floor, 1.0 / depth_scale_m)
+
+
+@numba.njit(cache=True, nogil=True)
+def _gravity_channels(
+    normal: np.ndarray,
+    vertex: np.ndarray,
+    valid: np.ndarray,
+    axes: np.ndarray,
+    floor: float,
+    inv_depth_scale: float,
+) -> np.ndarray:
+    """One pass over the pixels: the rotated normal, scaled depth and scaled height above
+    ``floor`` (m) of ``gravity_geometry``, zeros where not ``valid``."""
+    h, w = valid.shape
+    out = np.zeros((h, w, 5), np.float32)
+    inv_height = np.float32(1.0 / HEIGHT_SCALE_M)
+    for y in range(h):
+        for x in range(w):
+            if not valid[y, x]:
+                continue
+            nx, ny, nz = normal[y, x, 0], normal[y, x, 1], normal[y, x, 2]
+            px, py, pz = vertex[y, x, 0], vertex[y, x, 1], vertex[y, x, 2]
+            for c in range(3):
+                out[y, x, c] = axes[c, 0] * nx + axes[c, 1] * ny + axes[c, 2] * nz
+            out[y, x, 3] = pz * inv_depth_scale
+            height = -(axes[1, 0] * px + axes[1, 1] * py + axes[1, 2] * pz)
+            out[y, x, 4] = (height - floor) * inv_height
     return out
