@@ -54,3 +54,25 @@ def test_evaluate_and_folded_temperature(tmp_path: Path) -> None:
     assert torch.allclose(state["classifier.bias"] * 4.0, model.state_dict()["classifier.bias"])
     with pytest.raises(ValueError):
         write_calibrated(ckpt, 2.0)
+
+
+def test_main_names_shipped_networks_and_fails_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from inseg_log.training.real_eval import main
+
+    frame = tmp_path / "f"
+    frame.mkdir()
+    cv2.imwrite(str(frame / "frame-000000.color.png"), np.full((48, 64, 3), 99, np.uint8))
+    cv2.imwrite(
+        str(frame / "frame-000000.class.png"), np.full((48, 64), CLASS_ID["wall"], np.uint16)
+    )
+    assert (
+        main([str(frame), "--checkpoint", "builtin-rgb", "--json", str(tmp_path / "r.json")]) == 0
+    )
+    assert "pooled" in capsys.readouterr().out and (tmp_path / "r.json").is_file()
+    for argv in ([str(frame), "--checkpoint", "nope.pt"], [str(tmp_path / "empty")]):
+        with pytest.raises(SystemExit) as info:
+            main(argv)
+        err = capsys.readouterr().err
+        assert info.value.code == 2 and err.count("\n") == 1 and "error:" in err

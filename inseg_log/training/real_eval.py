@@ -188,14 +188,22 @@ def format_report(result: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from inseg_log.stages.unet import BUILTIN_CHECKPOINT
+    from inseg_log.stages.unet import BUILTIN_CHECKPOINTS
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("folders", nargs="+", type=Path)
-    parser.add_argument("--checkpoint", type=Path, default=BUILTIN_CHECKPOINT)
+    parser.add_argument("--checkpoint", default="builtin",
+                        help=f"a checkpoint file or a shipped network: "
+                        f"{', '.join(BUILTIN_CHECKPOINTS)} (default builtin)")  # fmt: skip
     parser.add_argument("--json", type=Path, default=None, help="also write the result here")
     args = parser.parse_args(argv)
-    result = evaluate(args.folders, args.checkpoint)
+    checkpoint = BUILTIN_CHECKPOINTS.get(args.checkpoint) or Path(args.checkpoint)
+    if not checkpoint.is_file():
+        parser.exit(2, f"real_eval: error: no checkpoint at {checkpoint}\n")
+    try:
+        result = evaluate(args.folders, checkpoint)
+    except (OSError, ValueError) as exc:
+        parser.exit(2, f"real_eval: error: {str(exc).splitlines()[0]}\n")
     print(format_report(result))
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
