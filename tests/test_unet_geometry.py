@@ -206,18 +206,19 @@ def test_dataset_reads_depth_and_intrinsics_as_geometry(tmp_path: Path) -> None:
     assert "\n" not in str(info.value)
 
 
-def test_train_fine_tunes_a_geometry_checkpoint(tmp_path: Path) -> None:
+@pytest.mark.parametrize("mode", ["normal_depth", "gravity"])
+def test_train_fine_tunes_a_geometry_checkpoint(tmp_path: Path, mode: str) -> None:
     from inseg_log.training import TrainConfig, train
 
     _write_rgbd_folder(tmp_path / "rooms" / "room")
-    path = _geometry_checkpoint(tmp_path / "g.pt")
+    path = _geometry_checkpoint(tmp_path / "g.pt", mode=mode)
     config = TrainConfig(train_dirs=(tmp_path / "rooms",), epochs=1, steps_per_epoch=2,
                          batch_size=2, width=W, height=H, val_fraction=0.0, init=path,
                          output=tmp_path / "tuned.pt")  # fmt: skip
     result = train(config, progress=False)
-    assert result.model.config.geometry == "normal_depth"
+    assert result.model.config.geometry == mode
     model, _ = load_checkpoint(tmp_path / "tuned.pt")
-    assert model.config.in_channels == 7
+    assert model.config.in_channels == (7 if mode == "normal_depth" else 8)
 
 
 @pytest.mark.parametrize("mode", ["normal_depth", "gravity"])
