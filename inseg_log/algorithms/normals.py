@@ -221,18 +221,16 @@ def window_normals(
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _store_unit_facing_camera(out, ok, v, y, x, n0, n1, n2) -> None:
-    """Write the unit vector of (n0, n1, n2) at (y, x), flipped to face the camera (n . v < 0);
-    a vanishing sum marks the pixel invalid instead (scalars: no array view per pixel)."""
+def _unit_facing_camera(n0, n1, n2, v0, v1, v2) -> tuple[bool, float, float, float]:
+    """The unit vector of (n0, n1, n2) flipped to face the camera at point (v0, v1, v2)
+    (n . v < 0), and whether it exists (False: the sum vanishes). Scalars in and out: a helper
+    taking the arrays costs ~2x the whole pixel loop in numba (2.7 vs 1.1 ms at 320x240)."""
     norm = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
     if norm <= 1e-6:
-        ok[y, x] = False
-        return
-    if n0 * v[y, x, 0] + n1 * v[y, x, 1] + n2 * v[y, x, 2] > 0:
+        return False, n0, n1, n2
+    if n0 * v0 + n1 * v1 + n2 * v2 > 0:
         norm = -norm
-    out[y, x, 0] = n0 / norm
-    out[y, x, 1] = n1 / norm
-    out[y, x, 2] = n2 / norm
+    return True, n0 / norm, n1 / norm, n2 / norm
 
 
 @njit(cache=True, nogil=True)
@@ -278,9 +276,14 @@ def _most_coherent_unit_normals(
                     best, by, bx = coherence[yb, xa], yb, xa
                 if xb < w and coherence[yb, xb] > best:
                     best, by, bx = coherence[yb, xb], yb, xb
-            _store_unit_facing_camera(
-                out, ok, v, y, x, summed[by, bx, 0], summed[by, bx, 1], summed[by, bx, 2]
-            )
+            good, u0, u1, u2 = _unit_facing_camera(
+                summed[by, bx, 0], summed[by, bx, 1], summed[by, bx, 2],
+                v[y, x, 0], v[y, x, 1], v[y, x, 2],
+            )  # fmt: skip
+            if good:
+                out[y, x, 0], out[y, x, 1], out[y, x, 2] = u0, u1, u2
+            else:
+                ok[y, x] = False
     return out
 
 
@@ -337,9 +340,14 @@ def _renormalise(summed: np.ndarray, ok: np.ndarray, v: np.ndarray) -> np.ndarra
         for x in range(w):
             if not ok[y, x]:
                 continue
-            _store_unit_facing_camera(
-                out, ok, v, y, x, summed[y, x, 0], summed[y, x, 1], summed[y, x, 2]
-            )
+            good, u0, u1, u2 = _unit_facing_camera(
+                summed[y, x, 0], summed[y, x, 1], summed[y, x, 2],
+                v[y, x, 0], v[y, x, 1], v[y, x, 2],
+            )  # fmt: skip
+            if good:
+                out[y, x, 0], out[y, x, 1], out[y, x, 2] = u0, u1, u2
+            else:
+                ok[y, x] = False
     return out
 
 
