@@ -251,27 +251,38 @@ def _update_elements(
     Returns the new element count, or -1 when the element arrays are full (caller grows them).
     """
     capacity = elem_label.shape[0]
+    mask = np.int64(table_keys.shape[0] - 1)
     for i in range(rows.shape[0]):
         lab = pixel_label[i]
         if lab <= 0:
             continue
         r = rows[i]
         if r < 0:
-            r = _find(table_keys, table_rows, keys[i : i + 1])[0]
-        if r < 0:
-            if n_elements >= capacity:
-                return -1
-            r = n_elements
-            _insert(table_keys, table_rows, keys[i], r)
-            elem_label[r] = lab
-            elem_conf[r] = 1
-            elem_pos[r] = points[i]
-            elem_normal[r] = normals[i]
-            elem_weight[r] = 1.0
-            elem_seen[r] = frame_id
-            label_count[lab] += 1
-            n_elements += 1
-            continue
+            # a voxel new before this frame: probe as _find, inline (a _find of a 1-element
+            # slice allocated per pixel: ~half of this loop's time)
+            key = keys[i]
+            s = _slot(key, mask)
+            while table_keys[s] != -1:
+                if table_keys[s] == key:
+                    r = table_rows[s]
+                    break
+                s = (s + 1) & mask
+            if r < 0:
+                if n_elements >= capacity:
+                    return -1
+                r = n_elements
+                table_keys[s] = key  # the first free slot of key's probe: _insert's slot
+                table_rows[s] = r
+                elem_label[r] = lab
+                elem_conf[r] = 1
+                for c in range(3):
+                    elem_pos[r, c] = points[i, c]
+                    elem_normal[r, c] = normals[i, c]
+                elem_weight[r] = 1.0
+                elem_seen[r] = frame_id
+                label_count[lab] += 1
+                n_elements += 1
+                continue
         if elem_seen[r] == frame_id:
             continue
         elem_seen[r] = frame_id
