@@ -74,10 +74,17 @@ def finish_render(
             d = depth[y, x]
             if not d > 0:
                 continue
-            p = np.empty(8, np.float32)
-            for k in range(8):
-                p[k] = tsdf[index8[y, x, k]] * ratio8[y, x, k]
-            sdf = ((p[0] + p[1]) + (p[2] + p[3])) + ((p[4] + p[5]) + (p[6] + p[7]))
+            # eight float32 products as scalars (an 8-element array per pixel was an allocation
+            # per pixel: half of this function's time)
+            p0 = tsdf[index8[y, x, 0]] * ratio8[y, x, 0]
+            p1 = tsdf[index8[y, x, 1]] * ratio8[y, x, 1]
+            p2 = tsdf[index8[y, x, 2]] * ratio8[y, x, 2]
+            p3 = tsdf[index8[y, x, 3]] * ratio8[y, x, 3]
+            p4 = tsdf[index8[y, x, 4]] * ratio8[y, x, 4]
+            p5 = tsdf[index8[y, x, 5]] * ratio8[y, x, 5]
+            p6 = tsdf[index8[y, x, 6]] * ratio8[y, x, 6]
+            p7 = tsdf[index8[y, x, 7]] * ratio8[y, x, 7]
+            sdf = ((p0 + p1) + (p2 + p3)) + ((p4 + p5) + (p6 + p7))
             corrected = np.float32(d + np.float32(sdf * trunc_m))
             if not corrected > 0:
                 continue
