@@ -173,32 +173,11 @@ def _rehash(table_keys: np.ndarray, table_rows: np.ndarray, capacity: int):
 
 
 @numba.njit(cache=True, nogil=True)
-def _to_world(vertex, normal, pix, rot, trans):
-    """World points, world normals and unit world ray directions of the pixels ``pix``.
-
-    A fixed-order loop rather than BLAS, so results do not depend on the BLAS build or threads.
-    """
-    n = pix.shape[0]
-    points = np.empty((n, 3), np.float64)
-    normals = np.empty((n, 3), np.float64)
-    rays = np.empty((n, 3), np.float64)
-    for i in range(n):
-        p = pix[i]
-        x, y, z = np.float64(vertex[p, 0]), np.float64(vertex[p, 1]), np.float64(vertex[p, 2])
-        nx, ny, nz = np.float64(normal[p, 0]), np.float64(normal[p, 1]), np.float64(normal[p, 2])
-        norm = np.sqrt(x * x + y * y + z * z)
-        inv = 1.0 / norm if norm > 1e-9 else 0.0
-        for c in range(3):
-            points[i, c] = rot[c, 0] * x + rot[c, 1] * y + rot[c, 2] * z + trans[c]
-            normals[i, c] = rot[c, 0] * nx + rot[c, 1] * ny + rot[c, 2] * nz
-            rays[i, c] = (rot[c, 0] * x + rot[c, 1] * y + rot[c, 2] * z) * inv
-    return points, normals, rays
-
-
-@numba.njit(cache=True, nogil=True)
 def _frame_points(vertex, normal, valid, rot, trans, voxel_size):
     """The frame's valid pixels with finite vertices in raster order, their world points,
-    normals and rays (``_to_world``) and voxel keys (as ``voxel_keys``) in one pass.
+    world normals, unit world ray directions and voxel keys (as ``voxel_keys``) in one pass
+    over the points (a fixed-order loop rather than BLAS, so results do not depend on the BLAS
+    build or threads).
 
     Returns pix (P,) int64 flat pixel indices, points, normals, rays (P, 3) float64, keys (P,)
     int64 and whether every point lies inside the representable map.
@@ -215,13 +194,24 @@ def _frame_points(vertex, normal, valid, rot, trans, voxel_size):
             pix[n] = p
             n += 1
     pix = pix[:n]
-    points, normals, rays = _to_world(vertex, normal, pix, rot, trans)
+    points = np.empty((n, 3), np.float64)
+    normals = np.empty((n, 3), np.float64)
+    rays = np.empty((n, 3), np.float64)
     keys = np.empty(n, np.int64)
     inside = True
     lo, hi = -float(_OFFSET), float(_MASK - _OFFSET)
     for i in range(n):
+        p = pix[i]
+        x, y, z = np.float64(vertex[p, 0]), np.float64(vertex[p, 1]), np.float64(vertex[p, 2])
+        nx, ny, nz = np.float64(normal[p, 0]), np.float64(normal[p, 1]), np.float64(normal[p, 2])
+        norm = np.sqrt(x * x + y * y + z * z)
+        inv = 1.0 / norm if norm > 1e-9 else 0.0
         key = np.int64(0)
         for c in range(3):
+            q = rot[c, 0] * x + rot[c, 1] * y + rot[c, 2] * z  # camera ray rotated into the world
+            points[i, c] = q + trans[c]
+            normals[i, c] = rot[c, 0] * nx + rot[c, 1] * ny + rot[c, 2] * nz
+            rays[i, c] = q * inv
             f = np.floor(points[i, c] / voxel_size)
             if not (lo <= f <= hi):
                 inside = False
