@@ -31,6 +31,7 @@ from mcap.data_stream import ReadDataStream
 from mcap.reader import SeekingReader, make_reader
 from mcap.records import Chunk, ChunkIndex, Message, MessageIndex
 from mcap.stream_reader import breakup_chunk
+from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 
 #: Metadata record naming the layout (key ``layout``); its presence means "no Schema or Channel
@@ -53,6 +54,7 @@ _PRIVATE = (
     "_Writer__chunk_indices",
     "_Writer__enable_data_crcs",
     "_Writer__record_builder",
+    "_Writer__compression",
 )
 
 
@@ -60,6 +62,12 @@ _PRIVATE = (
 #: ``zstandard.compress(data)`` (level 3); level 1 costs ~2/3 of its CPU (7-Scenes frames:
 #: 4.5 instead of 6.6 ms a frame) for ~3 % larger files. Readers see ordinary zstd chunks.
 ZSTD_LEVEL = 1
+
+#: A channel group whose first compressed chunk saves less than this fraction of its size is
+#: stored uncompressed from its next chunk on: raw colour images shrink by ~6 % under zstd for
+#: ~0.6 ms of the writer's CPU a frame (7-Scenes, 320x240). Readers see ordinary chunks with
+#: compression "" (MCAP's "none"); the messages are the same bytes either way.
+STORE_BELOW_SAVING = 0.10
 
 
 class _LevelledZstd:
@@ -299,6 +307,11 @@ class GroupedWriter(McapWriter):
         self._idle: ChunkBuilder = self._Writer__chunk_builder  # stays empty
         self._builders: dict[str, ChunkBuilder] = {}
         self._group_of_channel: dict[int, str] = {}
+        self._compression = self._Writer__compression
+        #: groups whose first chunk was compressed, and those stored uncompressed since then
+        #: (``STORE_BELOW_SAVING``)
+        self._judged: set[str] = set()
+        self._stored: set[str] = set()
 
     def start(self, profile: str = "", library: str = "") -> None:
         super().start(profile=profile, library=library)
@@ -336,7 +349,8 @@ class GroupedWriter(McapWriter):
         builder = self._builders.get(group)
         if builder is None:
             builder = self._builders[group] = _JoinedChunkBuilder()
-        self._Writer__chunk_builder = builder
+        chunks = len(self._Writer__chunk_indices)
+        self._select(group, builder)
         try:
             super().add_message(
                 channel_id=channel_id,
@@ -346,15 +360,41 @@ class GroupedWriter(McapWriter):
                 sequence=sequence,
             )
         finally:
-            self._Writer__chunk_builder = self._idle
+            self._deselect()
+        self._judge(group, chunks)
+
+    def _select(self, group: str, builder: ChunkBuilder) -> None:
+        """Make ``builder`` the mcap writer's open chunk, with the group's compression."""
+        self._Writer__chunk_builder = builder
+        if group in self._stored:
+            self._Writer__compression = CompressionType.NONE
+
+    def _deselect(self) -> None:
+        self._Writer__chunk_builder = self._idle
+        self._Writer__compression = self._compression
+
+    def _judge(self, group: str, chunks_before: int) -> None:
+        """After the group's first chunk is written: store the group's later chunks
+        uncompressed if compression saved less than ``STORE_BELOW_SAVING`` of its size."""
+        indices = self._Writer__chunk_indices
+        if group in self._judged or len(indices) == chunks_before:
+            return
+        self._judged.add(group)
+        chunk = indices[-1]
+        if chunk.compression and chunk.compressed_size > (
+            1.0 - STORE_BELOW_SAVING
+        ) * chunk.uncompressed_size:
+            self._stored.add(group)
 
     def _finalize_all(self) -> None:
-        for builder in self._builders.values():
-            self._Writer__chunk_builder = builder
+        for group, builder in self._builders.items():
+            chunks = len(self._Writer__chunk_indices)
+            self._select(group, builder)
             try:
                 self._Writer__finalize_chunk()
             finally:
-                self._Writer__chunk_builder = self._idle
+                self._deselect()
+            self._judge(group, chunks)
 
     def flush(self) -> None:
         self._finalize_all()

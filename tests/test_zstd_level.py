@@ -83,3 +83,35 @@ def test_joined_builders_write_the_bytes_of_mcaps_own(monkeypatch) -> None:
     assert rows == [[o, len(r), zlib.crc32(r)] for o, r in chunks(ours)]
     got = sorted((m.sequence, bytes(m.data)) for _, _, m in reader.iter_messages())
     assert got == [(i, bytes(d)) for i, (_, d) in enumerate(messages)]
+
+
+def test_incompressible_channel_is_stored_after_its_first_chunk() -> None:
+    from inseg_log.mcap_chunks import STORE_BELOW_SAVING
+
+    rng = np.random.default_rng(2)
+    noise = [rng.integers(0, 256, 20_000, dtype=np.uint8).tobytes() for _ in range(4)]
+    flat = [bytes(20_000) for _ in range(4)]  # zeros: compresses to almost nothing
+    out = BytesIO()
+    writer = GroupedWriter(out, compression=CompressionType.ZSTD, enable_crcs=True)
+    writer.start(profile="test")
+    schema = writer.register_schema("raw", "", b"")
+    noisy, zeros = (writer.register_channel(t, "raw", schema) for t in ("/noise", "/zeros"))
+    for i in range(4):
+        writer.add_message(noisy, log_time=i, data=noise[i], publish_time=i, sequence=i)
+        writer.add_message(zeros, log_time=i, data=flat[i], publish_time=i, sequence=i)
+        writer.flush()  # one chunk per channel and frame
+    writer.finish()
+    out.seek(0)
+    reader = make_reader(out)
+    summary = reader.get_summary()
+    by_channel: dict[int, list[str]] = {}
+    for chunk in summary.chunk_indexes:
+        (channel,) = chunk.message_index_offsets
+        by_channel.setdefault(channel, []).append(chunk.compression)
+        if chunk.compression == "zstd" and channel == noisy:  # the first: it saved too little
+            assert chunk.compressed_size > (1 - STORE_BELOW_SAVING) * chunk.uncompressed_size
+    assert by_channel[noisy] == ["zstd", "", "", ""]
+    assert by_channel[zeros] == ["zstd"] * 4
+    got = {(c.topic, m.sequence): m.data for _, c, m in reader.iter_messages()}
+    assert [got["/noise", i] for i in range(4)] == noise
+    assert [got["/zeros", i] for i in range(4)] == flat
