@@ -344,46 +344,58 @@ def _iterate(
 def _components(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """4-connected components of equal label, numbered in raster order of their first pixel.
 
+    Union-find over the raster (each set's root is its first pixel in raster order; a pixel
+    joins its left neighbour, then its upper one unless the up-left pixel already links the
+    two), then one pass numbering the roots in raster order: the same components and numbers as
+    a flood fill from each unvisited pixel in raster order, without a queue.
+
     Returns:
         comp: (H, W) int32 component ids; size: (C,) int64 pixel counts; owner: (C,) input label.
     """
     h, w = labels.shape
-    comp = np.full((h, w), -1, dtype=np.int32)
-    size = np.zeros(h * w, dtype=np.int64)
-    owner = np.zeros(h * w, dtype=np.int64)
-    qy = np.empty(h * w, dtype=np.int32)  # queue as coordinates: no division per pixel
-    qx = np.empty(h * w, dtype=np.int32)
+    n = h * w
+    flat = labels.ravel()
+    parent = np.arange(n, dtype=np.int32)
+    for y in range(h):
+        row = y * w
+        for x in range(w):
+            p = row + x
+            lab = flat[p]
+            left = x > 0 and flat[p - 1] == lab
+            if left:
+                a = p - 1
+                while parent[a] != a:
+                    a = parent[a]
+                parent[p] = a
+            if y > 0 and flat[p - w] == lab and not (left and flat[p - w - 1] == lab):
+                a = p - w
+                while parent[a] != a:
+                    parent[a] = parent[parent[a]]
+                    a = parent[a]
+                b = p
+                while parent[b] != b:
+                    b = parent[b]
+                if a < b:  # the smaller index stays the root: roots are first pixels
+                    parent[b] = a
+                elif b < a:
+                    parent[a] = b
+    comp = np.empty((h, w), dtype=np.int32)
+    cflat = comp.ravel()
+    size = np.zeros(n, dtype=np.int64)
+    owner = np.zeros(n, dtype=np.int64)
     n_comp = 0
-    for sy in range(h):
-        for sx in range(w):
-            if comp[sy, sx] >= 0:
-                continue
-            original = labels[sy, sx]
-            comp[sy, sx] = n_comp
-            qy[0], qx[0] = sy, sx
-            head, tail = 0, 1
-            while head < tail:
-                cy, cx = qy[head], qx[head]
-                head += 1
-                if cy > 0 and comp[cy - 1, cx] < 0 and labels[cy - 1, cx] == original:
-                    comp[cy - 1, cx] = n_comp
-                    qy[tail], qx[tail] = cy - 1, cx
-                    tail += 1
-                if cy + 1 < h and comp[cy + 1, cx] < 0 and labels[cy + 1, cx] == original:
-                    comp[cy + 1, cx] = n_comp
-                    qy[tail], qx[tail] = cy + 1, cx
-                    tail += 1
-                if cx > 0 and comp[cy, cx - 1] < 0 and labels[cy, cx - 1] == original:
-                    comp[cy, cx - 1] = n_comp
-                    qy[tail], qx[tail] = cy, cx - 1
-                    tail += 1
-                if cx + 1 < w and comp[cy, cx + 1] < 0 and labels[cy, cx + 1] == original:
-                    comp[cy, cx + 1] = n_comp
-                    qy[tail], qx[tail] = cy, cx + 1
-                    tail += 1
-            size[n_comp] = tail
-            owner[n_comp] = original
+    for p in range(n):
+        a = parent[p]
+        while parent[a] != a:
+            a = parent[a]
+        parent[p] = a
+        if a == p:
+            cflat[p] = n_comp
+            owner[n_comp] = flat[p]
             n_comp += 1
+        else:
+            cflat[p] = cflat[a]
+        size[cflat[p]] += 1
     return comp, size[:n_comp], owner[:n_comp]
 
 
@@ -423,15 +435,25 @@ def enforce_connectivity(labels: np.ndarray, min_size: int) -> tuple[np.ndarray,
         if largest[owner[c]] == c or size[c] >= min_size:
             new_id[c] = k
             k += 1
-    out = np.full((h, w), -1, dtype=np.int32)
+    out = np.empty((h, w), dtype=np.int32)
+    for y in range(h):
+        for x in range(w):
+            out[y, x] = new_id[comp[y, x]]
     qy = np.empty(h * w, dtype=np.int32)
     qx = np.empty(h * w, dtype=np.int32)
+    # The growth's queue starts with the anchor pixels in raster order; only those next to an
+    # orphan pixel can ever assign one, so the others are left out (same growth, same order).
     tail = 0
     for y in range(h):
         for x in range(w):
-            lab = new_id[comp[y, x]]
-            if lab >= 0:
-                out[y, x] = lab
+            if out[y, x] < 0:
+                continue
+            if (
+                (y > 0 and out[y - 1, x] < 0)
+                or (y + 1 < h and out[y + 1, x] < 0)
+                or (x > 0 and out[y, x - 1] < 0)
+                or (x + 1 < w and out[y, x + 1] < 0)
+            ):
                 qy[tail], qx[tail] = y, x
                 tail += 1
     head = 0
