@@ -108,11 +108,14 @@ class GoodBatch(NamedTuple):
     where not valid."""
 
 
-def _check_points(points: np.ndarray, name: str) -> np.ndarray:
+def _check_points(points: np.ndarray, name: str, keep_float32: bool = False) -> np.ndarray:
+    """``points`` as a (P, 3) float64 array (float32 kept with ``keep_float32``); ValueError on a
+    bad shape or non-finite coordinates."""
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"{name} must have shape (P, 3), got {pts.shape}")
-    pts = pts.astype(np.float64, copy=False)
+    if not (keep_float32 and pts.dtype == np.float32):
+        pts = pts.astype(np.float64, copy=False)
     if not np.isfinite(pts).all():
         raise ValueError(f"{name} contains non-finite coordinates")
     return pts
@@ -339,7 +342,9 @@ def good_descriptors(
         ValueError: on mismatched shapes, non-finite vertices or labels outside [0, n_labels).
     """
     config = GoodConfig(bins=bins, margin=margin, grid_center=grid_center, min_points=min_points)
-    pts = np.ascontiguousarray(_check_points(vertices, "vertices"))
+    # float32 points stay float32: the passes convert each coordinate to float64 before any
+    # arithmetic (the same values as a float64 copy, without the copy)
+    pts = np.ascontiguousarray(_check_points(vertices, "vertices", keep_float32=True))
     lab = np.asarray(labels)
     if lab.shape != (pts.shape[0],):
         raise ValueError(f"labels must have shape ({pts.shape[0]},), got {lab.shape}")
