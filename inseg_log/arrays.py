@@ -43,12 +43,13 @@ def unpack_array(message: NdArray) -> np.ndarray:
     dtype = np.dtype(message.dtype)
     shape = tuple(int(n) for n in message.shape)
     expected = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-    if len(message.data) != expected:
+    data = message.data  # each access of a bytes field copies it (upb): read it once
+    if len(data) != expected:
         raise ValueError(
-            f"array payload has {len(message.data)} bytes, expected {expected} for "
+            f"array payload has {len(data)} bytes, expected {expected} for "
             f"{message.dtype} {shape}"
         )
-    return np.frombuffer(message.data, dtype=dtype).reshape(shape)
+    return np.frombuffer(data, dtype=dtype).reshape(shape)
 
 
 def timestamp(ns: int) -> Timestamp:
@@ -105,12 +106,13 @@ def unpack_image(message: RawImage) -> np.ndarray:
     dtype, channels = IMAGE_ENCODINGS[message.encoding]
     dtype = np.dtype(dtype)
     row = message.width * channels * dtype.itemsize
-    if message.step != row or len(message.data) != row * message.height:
+    data = message.data  # each access of a bytes field copies it (upb): read it once
+    if message.step != row or len(data) != row * message.height:
         raise ValueError(
-            f"image payload of {len(message.data)} bytes does not match "
+            f"image payload of {len(data)} bytes does not match "
             f"{message.width}x{message.height} {message.encoding}"
         )
-    array = np.frombuffer(message.data, dtype=dtype)
+    array = np.frombuffer(data, dtype=dtype)
     shape = (
         (message.height, message.width)
         if channels == 1
