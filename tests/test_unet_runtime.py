@@ -197,6 +197,12 @@ def test_int8_graph_agrees_with_fp32_and_is_cached_apart(tmp_path: Path) -> None
     assert fp32.exported[0] != int8.exported[0] and again.exported == int8.exported
     with pytest.raises(RuntimeError, match="int8"):
         load_runtime(BUILTIN_CHECKPOINT, "torch", "cpu", precision="int8")
+    # the stage's default, "auto": int8 on ONNX Runtime on the CPU, fp32 on torch
+    auto = load_runtime(BUILTIN_CHECKPOINT, "onnxruntime", "cpu", cache=tmp_path, precision="auto")
+    assert auto.predict(frame.color, False, geo)[0].tobytes() == p1.tobytes()
+    assert auto.name == int8.name and auto.exported == int8.exported
+    torch_auto = load_runtime(BUILTIN_CHECKPOINT, "torch", "cpu", precision="auto")
+    assert "int8" not in torch_auto.name
 
 
 def test_class_argmax_is_numpy_argmax_over_classes() -> None:

@@ -15,7 +15,8 @@ and ``device`` allows it, else ONNX Runtime on the CPU, else torch on the CPU (w
 or the exporter is missing; the reason is kept in ``UNetRuntime.note``). The runtime's ``name``
 goes into the recording's manifest (``RunManifest.unet_runtime``).
 
-``precision="int8"`` (ONNX Runtime on the CPU only) quantizes the exported graph statically
+``precision="int8"`` (ONNX Runtime on the CPU only; what ``precision="auto"``, the default, gives
+there, fp32 elsewhere: torch, CUDA) quantizes the exported graph statically
 (``quantize_int8``: QDQ, per-channel int8 weights, uint8 activations whose ranges come from
 ``CALIBRATION_FRAMES`` frames of synthetic training rooms, never evaluation rooms or real
 frames); the quantized graph is cached like the float one. On CPUs with VNNI/AMX it halves
@@ -57,7 +58,7 @@ QUANT_VERSION = 1
 #: Synthetic training rooms and frames whose activations set the int8 ranges.
 CALIBRATION_SEEDS = (1000, 1001, 1002, 1003)
 CALIBRATION_FRAMES = 16
-Precision = Literal["fp32", "int8"]
+Precision = Literal["auto", "fp32", "int8"]
 OPSET = 17
 #: Largest differences between the ONNX Runtime and torch outputs on the shipped checkpoint
 #: (absolute on the probabilities; on the features relative to their largest magnitude).
@@ -356,7 +357,8 @@ def load_runtime(
 ) -> UNetRuntime:
     """The U-Net of checkpoint ``path`` on the chosen runtime (see the module docstring).
 
-    ``precision="int8"`` needs ONNX Runtime on the CPU (RuntimeError otherwise, naming why).
+    ``precision="int8"`` needs ONNX Runtime on the CPU (RuntimeError otherwise, naming why);
+    ``precision="auto"`` is int8 where ONNX Runtime runs on the CPU and fp32 elsewhere.
 
     ``runtime="onnxruntime"`` uses the CUDA execution provider when onnxruntime-gpu offers it
     and ``device`` allows CUDA, the CPU otherwise; it raises RuntimeError when ONNX Runtime or
@@ -366,8 +368,8 @@ def load_runtime(
     path = Path(path)
     if runtime not in ("auto", "onnxruntime", "torch"):
         raise ValueError(f"runtime must be 'auto', 'onnxruntime' or 'torch', got {runtime!r}")
-    if precision not in ("fp32", "int8"):
-        raise ValueError(f"precision must be 'fp32' or 'int8', got {precision!r}")
+    if precision not in ("auto", "fp32", "int8"):
+        raise ValueError(f"precision must be 'auto', 'fp32' or 'int8', got {precision!r}")
     use_cuda = _cuda_wanted(device)
     if precision == "int8":
         if runtime == "torch":
@@ -394,6 +396,8 @@ def load_runtime(
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
     if use_cuda and "CUDAExecutionProvider" in ort.get_available_providers():
         providers = ("CUDAExecutionProvider", "CPUExecutionProvider")
+    if precision == "auto":
+        precision = "int8" if providers[0] == "CPUExecutionProvider" else "fp32"
     return OnnxUNetRuntime(model, file_sha256(path), threads, providers, cache, precision)
 
 

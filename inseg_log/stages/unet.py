@@ -67,11 +67,12 @@ class UNetStageConfig(StrictModel):
         "on the CPU (exported from the checkpoint, cached), else torch; the recording's manifest "
         "names the one used (unet_runtime)",
     )
-    precision: Literal["fp32", "int8"] = Field(
-        "fp32",
+    precision: Literal["auto", "fp32", "int8"] = Field(
+        "auto",
         description="'int8': ONNX Runtime on the CPU with a statically quantized graph "
-        "(ranges from synthetic training rooms; about half the CPU time on VNNI/AMX CPUs; "
-        "outputs differ from fp32, see docs/results.md)",
+        "(ranges from synthetic training rooms; ~0.55x the U-Net's CPU time on VNNI/AMX CPUs; "
+        "outputs differ from fp32 but the discovery's accuracy holds, see docs/results.md); "
+        "'auto' = int8 where ONNX Runtime runs on the CPU, fp32 elsewhere (torch, CUDA)",
     )
     full_resolution_features: bool = Field(
         False,
