@@ -34,7 +34,7 @@ def test_bench_forward_320x240(benchmark, threads: int) -> None:  # type: ignore
 
         depth = np.random.default_rng(1).uniform(1.0, 3.0, (240, 320)).astype(np.float32)
         k = np.array([[285.0, 0, 160], [0, 285.0, 120], [0, 0, 1]])
-        geometry = frame_geometry(depth, k)
+        geometry = frame_geometry(depth, k, net.config.geometry)
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:

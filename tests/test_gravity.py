@@ -171,3 +171,31 @@ def test_a_normal_depth_network_becomes_gravity_with_a_silent_height() -> None:
         add_geometry_inputs(grav, "normal_depth")
     with pytest.raises(ValueError, match="no geometry inputs"):
         network_geometry("hha", np.zeros((2, 2, 3)), np.zeros((2, 2, 3)), np.ones((2, 2), bool))
+
+
+def test_clutter_keeps_depth_and_height_of_gravity_inputs_together() -> None:
+    """A pasted clutter blob gets a new normal; with normal_depth inputs it also moves nearer,
+    with gravity inputs its depth and height stay as they were (scaling the depth alone would
+    leave the height of a point that is no longer there)."""
+    from inseg_log.training.augment import _OBJECTS, DomainRandomConfig, _clutter
+
+    depth, _ = _room_depth(20, 0)
+    vertex, normal, valid = vertex_normal_maps(depth, K, 0.05)
+    geo5 = gravity_geometry(normal, vertex, valid, DEPTH_SCALE_M)
+    geo4 = frame_geometry(depth, K)
+    from inseg_log.classes import TRAINED_CLASSES
+
+    floor = np.full((H, W), TRAINED_CLASSES.index("floor"), np.uint8)  # a support surface
+    cfg = DomainRandomConfig(clutter=(3, 3))
+    for geo in (geo5, geo4):
+        out, targets = geo.copy(), floor.copy()
+        _clutter(np.zeros((H, W, 3), np.float32), targets, cfg, np.random.default_rng(1), None, out)
+        blob = (targets == _OBJECTS) & (geo[..., 3] > 0)
+        assert blob.sum() > 50
+        assert not np.allclose(out[blob, :3], geo[blob, :3])
+        if geo.shape[2] == 5:
+            np.testing.assert_array_equal(out[..., 3:], geo[..., 3:])
+        else:
+            assert (out[blob, 3] < geo[blob, 3]).all()
+    with pytest.raises(ValueError, match="no geometry inputs"):
+        add_geometry_inputs(UNet(UNetConfig(channels=(8, 16), feature_dim=8)), "hha")

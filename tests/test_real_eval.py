@@ -71,7 +71,9 @@ def test_main_names_shipped_networks_and_fails_in_one_line(
         main([str(frame), "--checkpoint", "builtin-rgb", "--json", str(tmp_path / "r.json")]) == 0
     )
     assert "pooled" in capsys.readouterr().out and (tmp_path / "r.json").is_file()
-    for argv in ([str(frame), "--checkpoint", "nope.pt"], [str(tmp_path / "empty")]):
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    junk = [str(frame), "--checkpoint", str(tmp_path / "junk.pt")]
+    for argv in ([str(frame), "--checkpoint", "nope.pt"], [str(tmp_path / "empty")], junk):
         with pytest.raises(SystemExit) as info:
             main(argv)
         err = capsys.readouterr().err

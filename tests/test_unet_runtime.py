@@ -202,7 +202,7 @@ def test_int8_graph_agrees_with_fp32_and_is_cached_apart(tmp_path: Path) -> None
     assert auto.predict(frame.color, False, geo)[0].tobytes() == p1.tobytes()
     assert auto.name == int8.name and auto.exported == int8.exported
     torch_auto = load_runtime(BUILTIN_CHECKPOINT, "torch", "cpu", precision="auto")
-    assert "int8" not in torch_auto.name
+    assert torch_auto.predict(frame.color, False, geo)[0].tobytes() != p1.tobytes()
 
 
 def test_class_argmax_is_numpy_argmax_over_classes() -> None:

@@ -4,8 +4,14 @@ Indoor scenes are full of surfaces that are either level (floor, table and seat 
 or upright (walls, cabinet fronts), so the direction that most normals are parallel or
 perpendicular to is gravity (Gupta, Arbelaez and Malik, CVPR 2013, the "HHA" encoding). With it
 the network sees what a camera-frame normal hides: how high a surface is above the floor, and
-whether it faces up whatever the camera's pitch and roll. Real hand-held frames are tilted in
-ways synthetic rooms do not imitate exactly; these inputs do not depend on it (issue 13).
+whether it faces up, for any pitch and roll up to ~45 degrees (issue 13: real hand-held frames
+are tilted in ways synthetic rooms do not imitate exactly).
+
+Limit: the estimate starts from a level camera, so beyond ~45 degrees of tilt (a camera looking
+steeply down at a desk) the floor's normals fall in the "perpendicular" set and it converges to
+the other Manhattan axis (90 degrees off): the floor is then taken for a wall, and the heights
+measure horizontal distance. The two answers fit the normals equally well; telling them apart
+needs a prior on which surfaces face up (floors are seen more often than ceilings), not tried.
 
 Camera frame: x right, y down, z forward (``slam_icp.vertex_normal_maps``).
 """

@@ -25,7 +25,9 @@ Architecture (sized for CPU speed at 320x240, see ``tests/bench_unet.py``):
 Input normalisation is fixed inside the model: ``forward`` takes RGB in [0, 255] as float and
 subtracts/divides the ImageNet mean/std (times 255). With ``geometry="normal_depth"`` four more
 input channels follow the RGB ones (``geometry_input``): the camera-frame unit normal of the
-pixel and its depth in metres divided by ``DEPTH_SCALE_M``, all zero where the depth is missing.
+pixel and its depth in metres divided by ``DEPTH_SCALE_M``, all zero where the depth is missing;
+with ``geometry="gravity"`` five (``gravity.gravity_geometry``): the normal in a gravity-aligned
+frame estimated from the frame's normals, the depth, and the height above the floor.
 Geometry does not depend on texture, lighting or white balance, which is what differs most
 between the synthetic training rooms and real cameras (issue 13). Inputs whose size is not a
 multiple of the total stride are replicate-padded and the outputs cropped back.
@@ -423,6 +425,8 @@ def add_geometry_inputs(model: UNet, geometry: str = "normal_depth") -> UNet:
     normal and depth weights (a level camera's gravity-frame normal is its camera-frame one)
     and gets zero weights for the height."""
     have = model.config.geometry
+    if geometry not in GEOMETRY_CHANNELS or geometry == "none":
+        raise ValueError(f"no geometry inputs named {geometry!r}")
     if have == geometry or (have != "none" and (have, geometry) != ("normal_depth", "gravity")):
         raise ValueError(f"the network already has {have} inputs, cannot add {geometry}")
     config = model.config.model_copy(update={"geometry": geometry})

@@ -15,13 +15,13 @@ and ``device`` allows it, else ONNX Runtime on the CPU, else torch on the CPU (w
 or the exporter is missing; the reason is kept in ``UNetRuntime.note``). The runtime's ``name``
 goes into the recording's manifest (``RunManifest.unet_runtime``).
 
-``precision="int8"`` (ONNX Runtime on the CPU only; what ``precision="auto"``, the default, gives
-there, fp32 elsewhere: torch, CUDA) quantizes the exported graph statically
-(``quantize_int8``: QDQ, per-channel int8 weights, uint8 activations whose ranges come from
-``CALIBRATION_FRAMES`` frames of synthetic training rooms, never evaluation rooms or real
-frames); the quantized graph is cached like the float one. On CPUs with VNNI/AMX it halves
-the U-Net's CPU time; it changes the outputs by more than ``TOLERANCE`` (measured accuracy in
-``docs/results.md``), so the manifest's ``unet_runtime`` says ``int8``.
+``precision="int8"`` (ONNX Runtime on the CPU only; what ``precision="auto"``, the pipeline's
+default ``unet.precision``, gives there, fp32 elsewhere: torch, CUDA) quantizes the exported
+graph statically (``quantize_int8``: QDQ, per-channel int8 weights, uint8 activations whose
+ranges come from ``CALIBRATION_FRAMES`` frames of synthetic training rooms, never evaluation
+rooms or real frames); the quantized graph is cached like the float one. On CPUs with VNNI/AMX
+it halves the U-Net's CPU time; it changes the outputs by more than ``TOLERANCE`` (measured
+accuracy in ``docs/results.md``), so the manifest's ``unet_runtime`` says ``int8``.
 
 Determinism: both runtimes run on the calling thread with a fixed thread count; ONNX Runtime
 runs its graph sequentially without spinning threads, so a frame gives the same bits every run

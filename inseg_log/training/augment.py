@@ -235,8 +235,10 @@ def _clutter(
     geometry: np.ndarray | None = None,
 ) -> None:
     """Paste textured blobs labelled ``objects`` on support surfaces (in place). With
-    ``geometry`` (H, W, 4) each blob also becomes a surface nearer the camera (depth x 0.85-0.97)
-    with one random normal facing the camera, so a blob's geometry is not the floor's."""
+    ``geometry`` (H, W, G) each blob also gets one random normal facing the camera, so a blob's
+    geometry is not the floor's; with ``normal_depth`` channels (G = 4) it also becomes a surface
+    nearer the camera (depth x 0.85-0.97). ``gravity`` channels (G = 5) keep their depth and
+    height, which stay consistent only together (a nearer point is also higher or lower)."""
     height, width = targets.shape
     count = int(rng.integers(config.clutter[0], config.clutter[1] + 1))
     if count == 0:
@@ -268,7 +270,9 @@ def _clutter(
             normal = np.array([*rng.uniform(-0.7, 0.7, 2), -1.0], np.float32)
             seen = sel & (geometry[..., 3] > 0)
             geometry[seen, :3] = normal / np.linalg.norm(normal)
-            geometry[seen, 3] *= np.float32(rng.uniform(0.85, 0.97))
+            nearer = np.float32(rng.uniform(0.85, 0.97))
+            if geometry.shape[2] == 4:
+                geometry[seen, 3] *= nearer
 
 
 def paste_anomalies(
@@ -421,8 +425,9 @@ def randomize_rgbd(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """``randomize`` with the frame's geometry channels carried along.
 
-    ``geometry`` is (H, W, 4) float32 ``unet.geometry_input`` channels (camera-frame normal,
-    depth / scale; zeros where missing), or None. It gets the same zoom (nearest neighbour, so
+    ``geometry`` is (H, W, G) float32 ``unet.network_geometry`` channels (G = 4: camera-frame
+    normal, depth / scale; G = 5: gravity-frame normal, depth, height; zeros where missing), or
+    None. It gets the same zoom (nearest neighbour, so
     missing pixels stay missing), crop and horizontal flip as the colour (a flip negates the
     normal's x); its noise and holes come from ``randomize_depth`` before the normals are
     computed. Returns (color, targets, geometry or None) of the crop.

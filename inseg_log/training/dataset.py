@@ -317,7 +317,7 @@ def augment_rgbd(
     rng: np.random.Generator,
     crop: tuple[int, int] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """``augment`` with (H, W, 4) geometry channels (or None) given the same crop and flip."""
+    """``augment`` with (H, W, G) geometry channels (or None) given the same crop and flip."""
     height, width = targets.shape
     x0 = y0 = 0
     crop_w, crop_h = width, height

@@ -1,4 +1,4 @@
-"""Geometry inputs of training frames: depth files to the network's ``normal_depth`` channels.
+"""Geometry inputs of training frames: depth files to the network's geometry channels.
 
 The channels are computed exactly as the pipeline computes them at run time (the surface stage's
 default depth range and discontinuity threshold, ``slam_icp.vertex_normal_maps``,

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import pickle
 from pathlib import Path
 
 import cv2
@@ -202,8 +203,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.exit(2, f"real_eval: error: no checkpoint at {checkpoint}\n")
     try:
         result = evaluate(args.folders, checkpoint)
-    except (OSError, ValueError) as exc:
-        parser.exit(2, f"real_eval: error: {str(exc).splitlines()[0]}\n")
+    except (OSError, ValueError, RuntimeError, KeyError, TypeError, pickle.UnpicklingError) as exc:
+        # unreadable or foreign checkpoints (torch.load), unreadable images (cv2 gives None)
+        parser.exit(2, f"real_eval: error: {(str(exc) or type(exc).__name__).splitlines()[0]}\n")
     print(format_report(result))
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
