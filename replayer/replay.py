@@ -288,11 +288,27 @@ class ReplaySummary:
     bytes: int = 0
     chunks_copied: int = 0  # copied as bytes
     chunks_unpacked: int = 0  # decompressed to copy some of their messages
+    #: "field: recorded -> now" for each run fact a replayed stage reported (e.g. the network's
+    #: checkpoint or runtime) that differs from the recording's manifest: payloads will differ.
+    changed: list[str] = field(default_factory=list)
 
     @property
     def ms_per_frame(self) -> float:
         """Wall time of the replayed frames (rolling forward excluded), ms per frame."""
         return 1e3 * (self.wall_s - self.rolled_s) / max(self.frames_replayed, 1)
+
+
+def changed_run_facts(source: RunManifest, extras: dict[str, Any]) -> list[str]:
+    """"field: recorded -> now" for each run extra that is also a manifest field (set by a
+    stage when it starts, e.g. ``checkpoint_sha256``, ``unet_runtime``) and differs from the
+    recording's value; facts the recording did not have are not compared."""
+    out = []
+    for key in sorted(extras):
+        if key in RunManifest.model_fields and key not in ("config", "command"):
+            recorded = getattr(source, key)
+            if recorded is not None and recorded != extras[key]:
+                out.append(f"{key}: {recorded} -> {extras[key]}")
+    return out
 
 
 def replay_config(
@@ -534,6 +550,7 @@ class Replayer:
             only=self.plan.stages,
             prepare_ahead=True,
         )
+        summary.changed = changed_run_facts(self.source_manifest, dict(self.run_context.extras))
         writer: RecordingWriter | None = None
         gc.freeze()  # as the recorder: no full collection over the long-lived heap mid-replay
         try:

@@ -75,3 +75,24 @@ def test_update_keeps_the_recorded_checkpoint_path(tmp_path: Path, monkeypatch) 
     with Recording.open(golden) as rec:
         assert rec.manifest.config["unet"]["checkpoint"] == recorded
     assert recording_payloads(golden) == recording_payloads(PIPELINE)
+
+
+@pytest.mark.skipif(not PIPELINE.is_file(), reason="tests/goldens/pipeline.mcap not recorded")
+def test_replay_says_when_the_network_is_not_the_recorded_one(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The golden was recorded in fp32: replaying its network at int8 is reported (one stderr
+    line per changed fact), replaying it as recorded reports no runtime change."""
+    from inseg_log import cli
+    from inseg_log.replayer.replay import replay
+
+    as_recorded = replay(PIPELINE, tmp_path / "a.mcap", "unet", overrides=PIPELINE_OVERRIDES)
+    assert not [c for c in as_recorded.changed if "int8" in c]
+    args = ["replay", str(PIPELINE), "--from", "unet", "-o", str(tmp_path / "b.mcap"),
+            *(f"--set={o}" for o in (*PIPELINE_OVERRIDES, "unet.precision=int8"))]  # fmt: skip
+    assert cli.main(args) == 0
+    err = capsys.readouterr().err
+    notes = [line for line in err.splitlines() if line.startswith("inseg-log replay: note:")]
+    assert len(notes) == 1 and "unet_runtime" in notes[0] and notes[0].endswith(
+        "int8 (its outputs will differ)"
+    )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from inseg_log.commands.common import add_config_options, command_line, human_bytes
@@ -44,6 +45,9 @@ def run(args: argparse.Namespace) -> int:
         force=args.force,
         command=command_line(),
     )
+    for change in summary.changed:
+        print(f"inseg-log replay: note: not as recorded, {change} (its outputs will differ)",
+              file=sys.stderr)  # fmt: skip
     plan = summary.plan
     extra = f" (+ recomputed {', '.join(plan.recomputed)})" if plan.recomputed else ""
     print(f"replayed {', '.join(s for s in plan.stages if s not in plan.recomputed)}{extra}")
