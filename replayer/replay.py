@@ -304,7 +304,7 @@ def changed_run_facts(source: RunManifest, extras: dict[str, Any]) -> list[str]:
     recording's value; facts the recording did not have are not compared."""
     out = []
     for key in sorted(extras):
-        if key in RunManifest.model_fields and key not in ("config", "command"):
+        if key in RunManifest.model_fields:
             recorded = getattr(source, key)
             if recorded is not None and recorded != extras[key]:
                 out.append(f"{key}: {recorded} -> {extras[key]}")

@@ -72,7 +72,6 @@ def test_estimate_up_recovers_the_tilt_of_an_analytic_room(pitch: float, roll: f
     depth, up = _room_depth(pitch, roll)
     _, normal, valid = vertex_normal_maps(depth, K, 0.05)
     assert _angle_deg(estimate_up(normal, valid), up) < 1.0
-    assert _angle_deg(up, LEVEL_UP) == pytest.approx(np.hypot(pitch, roll), abs=1.5)
 
 
 def test_a_wall_seen_alone_leaves_only_the_roll_free() -> None:

@@ -64,16 +64,20 @@ def test_main_names_shipped_networks_and_fails_in_one_line(
     frame = tmp_path / "f"
     frame.mkdir()
     cv2.imwrite(str(frame / "frame-000000.color.png"), np.full((48, 64, 3), 99, np.uint8))
-    cv2.imwrite(
-        str(frame / "frame-000000.class.png"), np.full((48, 64), CLASS_ID["wall"], np.uint16)
-    )
-    assert (
-        main([str(frame), "--checkpoint", "builtin-rgb", "--json", str(tmp_path / "r.json")]) == 0
-    )
+    wall = np.full((48, 64), CLASS_ID["wall"], np.uint16)
+    cv2.imwrite(str(frame / "frame-000000.class.png"), wall)
+    report = str(tmp_path / "r.json")
+    assert main([str(frame), "--checkpoint", "builtin-rgb", "--json", report]) == 0
     assert "pooled" in capsys.readouterr().out and (tmp_path / "r.json").is_file()
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     junk = [str(frame), "--checkpoint", str(tmp_path / "junk.pt")]
-    for argv in ([str(frame), "--checkpoint", "nope.pt"], [str(tmp_path / "empty")], junk):
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "frame-000000.color.png").write_bytes(b"not a png")
+    cv2.imwrite(str(broken / "frame-000000.class.png"), wall)
+    bad_image = [str(broken), "--checkpoint", "builtin-rgb"]
+    cases = ([str(frame), "--checkpoint", "nope.pt"], [str(tmp_path / "empty")], junk, bad_image)
+    for argv in cases:
         with pytest.raises(SystemExit) as info:
             main(argv)
         err = capsys.readouterr().err

@@ -193,7 +193,7 @@ def test_dataset_reads_depth_and_intrinsics_as_geometry(tmp_path: Path) -> None:
     frames = find_labelled_frames(tmp_path)
     _, k = read_depth_file(frames[0].color, W, H)
     np.testing.assert_allclose(k, K, atol=1e-9)  # scaled from the 128x96 file to 64x48
-    image, targets = LabelledFrameDataset(frames, W, H, geometry=True)[0]
+    image, targets = LabelledFrameDataset(frames, W, H, geometry="normal_depth")[0]
     assert image.shape == (7, H, W) and targets.shape == (H, W)
     _, up = _floor_depth()
     seen = image[6] > 0
@@ -202,7 +202,7 @@ def test_dataset_reads_depth_and_intrinsics_as_geometry(tmp_path: Path) -> None:
     assert LabelledFrameDataset(frames, W, H)[0][0].shape == (3, H, W)
     (tmp_path / "room" / "frame-000000.depth.png").unlink()
     with pytest.raises(ValueError, match="no readable depth") as info:
-        LabelledFrameDataset(frames, W, H, geometry=True)[0]
+        LabelledFrameDataset(frames, W, H, geometry="normal_depth")[0]
     assert "\n" not in str(info.value)
 
 

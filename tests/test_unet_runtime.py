@@ -217,3 +217,28 @@ def test_class_argmax_is_numpy_argmax_over_classes() -> None:
     got = class_argmax(probs)
     assert got.dtype == np.int64
     np.testing.assert_array_equal(got, np.argmax(probs, axis=0))
+
+
+def test_a_corrupt_checkpoint_is_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Not a torch file, or a cut one: ``load_checkpoint`` says so in one line, and a recording
+    with it stops before writing anything (it was an "internal error")."""
+    from inseg_log import cli
+    from inseg_log.algorithms.unet import load_checkpoint
+
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes(BUILTIN_CHECKPOINT.read_bytes()[:5000])
+    for path in (junk, cut):
+        with pytest.raises(ValueError, match="not a readable checkpoint") as info:
+            load_checkpoint(path)
+        assert "\n" not in str(info.value)
+    out = tmp_path / "run.mcap"
+    code = cli.main(["record", "synthetic:seed=1000,frames=1", "-o", str(out),
+                     "--set", f"unet.checkpoint={junk}", "--set", "camera.width=64",
+                     "--set", "camera.height=48"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2 and "not a readable checkpoint" in err and "internal error" not in err
+    assert not out.exists() and not list(tmp_path.glob("run.mcap*"))

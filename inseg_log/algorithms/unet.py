@@ -40,6 +40,7 @@ break any CPU op used here; the training loop enables it while it runs.
 from __future__ import annotations
 
 import hashlib
+import pickle
 import warnings
 from pathlib import Path
 from typing import Any, Literal
@@ -51,6 +52,7 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from torch import nn
 
+from inseg_log.algorithms.gravity import gravity_geometry
 from inseg_log.classes import TRAINED_CLASSES
 
 #: Version of the checkpoint dictionary layout written by ``inseg_log.training.train``.
@@ -120,8 +122,6 @@ def network_geometry(
     if mode == "normal_depth":
         return geometry_input(normal, vertex[..., 2], valid)
     if mode == "gravity":
-        from inseg_log.algorithms.gravity import gravity_geometry
-
         return gravity_geometry(normal, vertex, valid, DEPTH_SCALE_M)
     raise ValueError(f"no geometry inputs named {mode!r}")
 
@@ -310,7 +310,10 @@ def load_checkpoint(path: Path) -> tuple[UNet, dict[str, Any]]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
-    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError) as exc:  # not torch, or cut
+        raise ValueError(f"{path} is not a readable checkpoint ({type(exc).__name__})") from None
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(
             f"{path} is not an inseg-log U-Net checkpoint (format {CHECKPOINT_FORMAT})"

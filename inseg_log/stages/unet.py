@@ -135,7 +135,7 @@ class UNetStage(Stage):
             self.network = load_runtime(
                 path, config.runtime, config.device, config.threads, precision=config.precision
             )
-        except RuntimeError as exc:
+        except (RuntimeError, ValueError) as exc:  # no runtime / not a usable checkpoint
             raise ConfigError(str(exc).splitlines()[0]) from None
         camera = getattr(getattr(run, "config", None), "camera", None)
         if camera is not None:  # export the ONNX graph of the processing size before frame 0

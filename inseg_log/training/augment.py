@@ -270,7 +270,7 @@ def _clutter(
             normal = np.array([*rng.uniform(-0.7, 0.7, 2), -1.0], np.float32)
             seen = sel & (geometry[..., 3] > 0)
             geometry[seen, :3] = normal / np.linalg.norm(normal)
-            nearer = np.float32(rng.uniform(0.85, 0.97))
+            nearer = np.float32(rng.uniform(0.85, 0.97))  # drawn for every G: same rng stream
             if geometry.shape[2] == 4:
                 geometry[seen, 3] *= nearer
 

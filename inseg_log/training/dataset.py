@@ -355,9 +355,9 @@ class LabelledFrameDataset:
     """Indexable labelled frames producing network-ready arrays.
 
     ``dataset[i]`` (or ``dataset.item(i, epoch)``) returns ``(image (C, h, w) float32, targets
-    (h, w) int64)``: RGB in [0, 255] (C = 3), followed with ``geometry`` set by the frame's
-    geometry channels (``True`` or ``"normal_depth"``: C = 7; ``"gravity"``: C = 8; from its
-    depth and intrinsics). With ``augment=None``
+    (h, w) int64)``: RGB in [0, 255] (C = 3), then, unless ``geometry`` is ``"none"``, the
+    frame's geometry channels (``"normal_depth"``: C = 7; ``"gravity"``: C = 8; from its depth
+    and intrinsics). With ``augment=None``
     frames are returned unchanged at ``width`` x ``height``; otherwise augmented with a
     generator seeded by (seed, epoch, i).
     """
@@ -370,7 +370,7 @@ class LabelledFrameDataset:
         augment_config: AugmentConfig | None = None,
         crop: tuple[int, int] | None = None,
         seed: int = 0,
-        geometry: bool | str = False,
+        geometry: str = "none",
     ) -> None:
         if not frames:
             raise ValueError("dataset has no labelled frames")
@@ -379,8 +379,6 @@ class LabelledFrameDataset:
         self.augment_config = augment_config
         self.crop = crop
         self.seed = seed
-        if isinstance(geometry, bool):
-            geometry = "normal_depth" if geometry else "none"
         self.geometry = geometry
 
     def __len__(self) -> int:

@@ -13,15 +13,13 @@ import cv2
 import numpy as np
 
 from inseg_log.algorithms.slam_icp import vertex_normal_maps
-from inseg_log.algorithms.unet import GEOMETRY_CHANNELS, network_geometry
+from inseg_log.algorithms.unet import network_geometry
 
 
 def frame_geometry(depth: np.ndarray, k: np.ndarray, mode: str = "normal_depth") -> np.ndarray:
     """(H, W, G) float32 ``unet.network_geometry`` channels (G = ``GEOMETRY_CHANNELS[mode]``:
     4 for ``normal_depth``, 5 for ``gravity``) of a (H, W) depth map in metres (0 = missing)
-    seen through the (3, 3) camera matrix ``k`` (pixels)."""
-    if GEOMETRY_CHANNELS.get(mode, 0) == 0:
-        raise ValueError(f"no geometry inputs named {mode!r}")
+    seen through the (3, 3) camera matrix ``k`` (pixels); ValueError for another ``mode``."""
     from inseg_log.stages.surface import SurfaceConfig
 
     cfg = SurfaceConfig()

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import pickle
 from pathlib import Path
 
 import cv2
@@ -106,8 +105,11 @@ def evaluate(folders: list[Path], checkpoint: Path, width: int = 320, height: in
     frames, logits_all, labels_all, novel_all = [], [], [], []
     for folder in folders:
         for color_path, label_path in frame_paths(folder):
-            color = cv2.imread(str(color_path), cv2.IMREAD_COLOR)[..., ::-1]
+            bgr = cv2.imread(str(color_path), cv2.IMREAD_COLOR)
             gt = cv2.imread(str(label_path), cv2.IMREAD_UNCHANGED)
+            if bgr is None or gt is None:
+                raise ValueError(f"cannot read {color_path} or {label_path}")
+            color = bgr[..., ::-1]
             color = resize_color(np.ascontiguousarray(color), width, height)
             gt = resize_nearest(gt, width, height)
             geometry = None
@@ -203,9 +205,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.exit(2, f"real_eval: error: no checkpoint at {checkpoint}\n")
     try:
         result = evaluate(args.folders, checkpoint)
-    except (OSError, ValueError, RuntimeError, KeyError, TypeError, pickle.UnpicklingError) as exc:
-        # unreadable or foreign checkpoints (torch.load), unreadable images (cv2 gives None)
-        parser.exit(2, f"real_eval: error: {(str(exc) or type(exc).__name__).splitlines()[0]}\n")
+    except (OSError, ValueError) as exc:
+        parser.exit(2, f"real_eval: error: {str(exc).splitlines()[0]}\n")
     print(format_report(result))
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
