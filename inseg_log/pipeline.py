@@ -23,11 +23,11 @@ from typing import Any
 
 import numpy as np
 
-from inseg_log.arrays import header, pack_array
+from inseg_log.arrays import header
 from inseg_log.camera import SOURCE_TOPICS
 from inseg_log.errors import ConfigError, FrameSkipped, RecordingError
-from inseg_log.schemas.inseg.v1.common_pb2 import NamedArray
 from inseg_log.schemas.inseg.v1.pipeline_pb2 import StageTiming, StateSnapshot
+from inseg_log.snapshot_wire import SerializedStateSnapshot, serialized_state_snapshot
 from inseg_log.stage import Channel, FrameContext, RunContext, Stage
 
 PIPELINE_FRAME = "/pipeline/frame"
@@ -507,16 +507,16 @@ class Pipeline:
     # -- state -----------------------------------------------------------------------------
     def snapshot_messages(
         self, frame: FrameContext, states: Mapping[str, Mapping[str, Any]] | None = None
-    ) -> dict[str, StateSnapshot]:
+    ) -> dict[str, SerializedStateSnapshot]:
         """A StateSnapshot per stateful stage, holding its state after ``frame`` (``states``:
-        stage name -> its ``snapshot()`` when the caller already took them)."""
+        stage name -> its ``snapshot()`` when the caller already took them), serialized with
+        one copy of each array (``inseg_log.snapshot_wire``; the writer takes it as a message,
+        and its attributes read like one)."""
         messages = {}
         for stage in self.stateful_stages():
             state = stage.snapshot() if states is None else states[stage.name]
-            messages[snapshot_topic(stage.name)] = StateSnapshot(
-                header=header(frame.index, frame.stamp_ns),
-                stage=stage.name,
-                arrays=[NamedArray(name=k, array=pack_array(v)) for k, v in sorted(state.items())],
+            messages[snapshot_topic(stage.name)] = serialized_state_snapshot(
+                frame.index, frame.stamp_ns, stage.name, state
             )
         return messages
 

@@ -130,7 +130,7 @@ def icp_variant(symmetric: bool, z_ref: float) -> Iterator[None]:
 @contextmanager
 def decaying_tsdf(gamma: float, floor: float = 3.0) -> Iterator[None]:
     """Weights of the voxels in the integrated blocks x ``gamma`` (not below ``floor``) first."""
-    orig = slam_map.LabelledTsdfMap.integrate
+    orig = slam_map.TsdfMap.integrate
 
     def integrate(self, blocks, depth, k, extrinsic, depth_max, trunc):  # type: ignore[no-untyped-def]
         buf, found = self.grid.hashmap().find(blocks)
@@ -141,11 +141,11 @@ def decaying_tsdf(gamma: float, floor: float = 3.0) -> Iterator[None]:
         weight[rows] = np.where(sub > floor, decayed, sub)
         orig(self, blocks, depth, k, extrinsic, depth_max, trunc)
 
-    slam_map.LabelledTsdfMap.integrate = integrate  # type: ignore[method-assign]
+    slam_map.TsdfMap.integrate = integrate  # type: ignore[method-assign]
     try:
         yield
     finally:
-        slam_map.LabelledTsdfMap.integrate = orig  # type: ignore[method-assign]
+        slam_map.TsdfMap.integrate = orig  # type: ignore[method-assign]
 
 
 @contextmanager

@@ -111,18 +111,6 @@ def test_runs_are_deterministic(room_frames):
         np.testing.assert_array_equal(x.model.vertex, y.model.vertex)
 
 
-def test_labels_read_write_round_trip(room_frames):
-    slam = DenseSlam(CFG)
-    r = slam.step(*room_frames[0][:2], SMALL, room_frames[0][2])
-    idx = np.unique(r.model.element_index[r.model.element_index >= 0])[:50]
-    labels, conf = slam.read_labels(idx)
-    assert np.all(labels == 0) and np.all(conf == 0)  # new voxels start unlabelled
-    slam.write_labels(idx, np.arange(1, 51, dtype=np.int32), np.full(50, 2.0, np.float32))
-    labels, conf = slam.read_labels(np.r_[idx, -1])
-    np.testing.assert_array_equal(labels, np.r_[np.arange(1, 51), 0])
-    np.testing.assert_array_equal(conf, np.r_[np.full(50, 2.0), 0])
-
-
 def test_icp_recovers_known_motion(room_frames):
     _, d, p = room_frames[0]
     k = SMALL.matrix()

@@ -1,12 +1,13 @@
-"""Dense RGB-D SLAM with a labelled TSDF map (paper sec. 3.1, "Dense SLAM").
+"""Dense RGB-D SLAM with a TSDF map (paper sec. 3.1, "Dense SLAM").
 
 The paper uses InfiniTAM v3 with a surfel map. Here the map is a voxel-block TSDF
-(:class:`~inseg_log.algorithms.slam_map.LabelledTsdfMap`, Open3D's hashed ``VoxelBlockGrid``)
-whose voxels carry segment labels, and tracking is KinectFusion-style frame-to-model projective
-point-to-plane ICP (:mod:`~inseg_log.algorithms.slam_icp`) against the map ray-cast at the
-previous pose, with a photometric term (intensity residuals against the frame the render was
-made for) that steps in where the geometry is weakly constrained. Open3D's own odometry is not
-used because its multi-threaded reductions are not bit-reproducible run to run; integration and
+(:class:`~inseg_log.algorithms.slam_map.TsdfMap`, Open3D's hashed ``VoxelBlockGrid``;
+segment labels live in the 3D segmentation map's own elements), and tracking is
+KinectFusion-style frame-to-model projective point-to-plane ICP
+(:mod:`~inseg_log.algorithms.slam_icp`) against the map ray-cast at the previous pose, with a
+photometric term (intensity residuals against the frame the render was made for) that steps in
+where the geometry is weakly constrained. Open3D's own odometry is not used because its
+multi-threaded reductions are not bit-reproducible run to run; integration and
 ray casting are per-voxel/per-pixel and are.
 
 Per frame (:meth:`DenseSlam.step`):
@@ -38,7 +39,7 @@ from inseg_log.algorithms.slam_icp import (
     vertex_normal_maps,
 )
 from inseg_log.algorithms.slam_keyframes import KeyframeStore, frame_code, pose_distance
-from inseg_log.algorithms.slam_map import LabelledTsdfMap, ModelRender
+from inseg_log.algorithms.slam_map import ModelRender, TsdfMap
 from inseg_log.frame import Intrinsics
 
 o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
@@ -248,12 +249,12 @@ def render_intrinsics(k: np.ndarray, stride: int) -> np.ndarray:
 
 
 class DenseSlam:
-    """Frame-to-model dense SLAM over a labelled TSDF (see module docstring)."""
+    """Frame-to-model dense SLAM over a TSDF (see module docstring)."""
 
     def __init__(self, config: SlamConfig | None = None) -> None:
         self.config = config or SlamConfig()
         self._device = o3c.Device("CPU:0")
-        self.map = LabelledTsdfMap(self.config.voxel_size, self.config.block_count, self._device)
+        self.map = TsdfMap(self.config.voxel_size, self.config.block_count, self._device)
         self._pose: np.ndarray | None = None
         self._velocity = np.eye(4)  # last tracked motion: current camera -> previous camera
         self._frames = 0  # frames processed
@@ -277,15 +278,6 @@ class DenseSlam:
         self._ref_intensity: np.ndarray | None = None
         # Intensity of the frame being stepped (None outside step or when the term is off).
         self._photo: np.ndarray | None = None
-
-    # -- label store interface used by the 3D segmentation map -------------------------------
-    def read_labels(self, element_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Labels (int32, 0 = none) and confidences (float32) of map elements (-1 -> 0)."""
-        return self.map.read_labels(element_index)
-
-    def write_labels(self, element_index: np.ndarray, labels: np.ndarray, conf: np.ndarray) -> None:
-        """Set labels/confidences of distinct valid elements of the latest render (1-D arrays)."""
-        self.map.write_labels(element_index, labels, conf)
 
     # -- main step ---------------------------------------------------------------------------
     def step(

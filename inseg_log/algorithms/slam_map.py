@@ -1,8 +1,9 @@
-"""A TSDF voxel-block map (Open3D ``VoxelBlockGrid``) whose voxels carry a segment label.
+"""A TSDF voxel-block map (Open3D ``VoxelBlockGrid``).
 
-Each voxel holds ``tsdf``, ``weight`` (fusion of Curless & Levoy 1996 / KinectFusion), and the
-segment attributes ``label`` (int32, 0 = none) and ``label_conf`` (float32) used by the 3D
-segmentation map (Tateno et al., IROS 2015). Voxels are addressed by a flat *element index*
+Each voxel holds ``tsdf`` and ``weight`` (fusion of Curless & Levoy 1996 / KinectFusion).
+Segment labels are not stored here: the 3D segmentation map keeps its own elements
+(``inseg_log.algorithms.label_map``), so per-voxel label buffers would only double the map's
+memory and snapshots. Voxels are addressed by a flat *element index*
 ``buf_index * 512 + voxel_offset`` into the hashmap's value buffers; element indices are valid
 until the next integration (the hashmap may grow and move its buffers).
 
@@ -20,9 +21,9 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
-_ATTRS = ("tsdf", "weight", "label", "label_conf")
-_DTYPES = (o3c.float32, o3c.float32, o3c.int32, o3c.float32)
-_NP_DTYPES = (np.float32, np.float32, np.int32, np.float32)
+_ATTRS = ("tsdf", "weight")
+_DTYPES = (o3c.float32, o3c.float32)
+_NP_DTYPES = (np.float32, np.float32)
 BLOCK_RES = 8
 VOXELS_PER_BLOCK = BLOCK_RES**3
 
@@ -131,8 +132,8 @@ class ModelRender:
     element_index: np.ndarray
 
 
-class LabelledTsdfMap:
-    """Voxel-block TSDF with per-voxel labels; a thin stateful wrapper over Open3D."""
+class TsdfMap:
+    """Voxel-block TSDF; a thin stateful wrapper over Open3D."""
 
     def __init__(self, voxel_size: float, block_count: int, device: o3c.Device) -> None:
         self.voxel_size = float(voxel_size)
@@ -144,7 +145,7 @@ class LabelledTsdfMap:
 
     def _new_grid(self) -> o3d.t.geometry.VoxelBlockGrid:
         return o3d.t.geometry.VoxelBlockGrid(
-            list(_ATTRS), list(_DTYPES), [1, 1, 1, 1], self.voxel_size, BLOCK_RES,
+            list(_ATTRS), list(_DTYPES), [1] * len(_ATTRS), self.voxel_size, BLOCK_RES,
             self.block_count, self.device,
         )  # fmt: skip
 
@@ -185,10 +186,6 @@ class LabelledTsdfMap:
         )
         buf, _ = hm.find(blocks)
         buf_np = buf.numpy().reshape(-1)
-        new = buf_np[~found_np]
-        # New blocks start unlabelled whatever the allocator left in the buffer.
-        self._flat("label").reshape(-1, VOXELS_PER_BLOCK)[new] = 0
-        self._flat("label_conf").reshape(-1, VOXELS_PER_BLOCK)[new] = 0.0
         weight = self._flat("weight").reshape(-1, VOXELS_PER_BLOCK)
         self.n_observed += _count_positive(weight, buf_np) - before
 
@@ -242,21 +239,6 @@ class LabelledTsdfMap:
             range_map_down_factor=_range_factor(width, height),
         )  # fmt: skip
         self._warm = True
-
-    def read_labels(self, element_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Labels (int32) and confidences (float32) of ``element_index`` (any shape, -1 -> 0)."""
-        ok = element_index >= 0
-        idx = np.where(ok, element_index, 0)
-        labels = np.where(ok, self._flat("label")[idx], 0).astype(np.int32)
-        conf = np.where(ok, self._flat("label_conf")[idx], 0).astype(np.float32)
-        return labels, conf
-
-    def write_labels(self, element_index: np.ndarray, labels: np.ndarray, conf: np.ndarray) -> None:
-        """Set label and confidence of distinct, valid element indices (1-D arrays)."""
-        if element_index.size and element_index.min() < 0:
-            raise ValueError("write_labels: element indices must be >= 0")
-        self._flat("label")[element_index] = labels.astype(np.int32)
-        self._flat("label_conf")[element_index] = conf.astype(np.float32)
 
     def size_blocks(self) -> int:
         """Number of allocated voxel blocks."""
