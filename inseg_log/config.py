@@ -65,10 +65,13 @@ class RecorderConfig(StrictModel):
         True, description="run independent stages of a frame in parallel threads"
     )
     workers: int = Field(
-        3,
+        2,
         ge=1,
         le=64,
-        description="threads for concurrent stages (3 on 2 cores: the U-Net starts at once)",
+        description="threads for concurrent stages (2 on 2 cores: with a third, the OS shares "
+        "the cores between the frames in flight and their ends bunch up; 2 with the critical "
+        "path first gave a lower median and p90 on the 7-Scenes sample and a training room, "
+        "docs/results.md)",
     )
     threads: int = Field(
         1,
@@ -77,6 +80,12 @@ class RecorderConfig(StrictModel):
         description="OpenCV / BLAS / torch thread pools (fixed for repeatable runs; 1: the "
         "stages already run in parallel, and pools on 320x240 images cost more CPU than they "
         "save)",
+    )
+    schedule: Literal["table", "critical_path"] = Field(
+        "critical_path",
+        description="which ready stage of a frame a free worker runs first: 'table' = table "
+        "order; 'critical_path' = the stage with the longest path of thread CPU still ahead "
+        "of it (costs measured as the run goes). Only the timing changes, never an output",
     )
     frames_in_flight: int = Field(
         2,

@@ -256,6 +256,12 @@ class Pipeline:
         self._running = 0  # stage runs handed to the workers and not done
         self._serials = itertools.count()
         self._order = {stage.name: i for i, stage in enumerate(self.stages)}
+        # Order of a frame's ready stages: table order, or (``recorder.schedule =
+        # "critical_path"``) the longest remaining path first, by each stage's thread CPU
+        # (a running mean, updated as frames end). Scheduling only: outputs never depend on it.
+        self._critical_path = config.recorder.schedule == "critical_path"
+        self._cost: dict[str, float] = {}
+        self._rank = dict(self._order)
 
     @staticmethod
     def _all_inputs(stage: Stage | type[Stage]) -> tuple[str, ...]:
@@ -403,7 +409,7 @@ class Pipeline:
                 if name in self._ahead and name not in job.prepared:
                     if name not in job.preparing:  # its pure part: no wait for earlier frames
                         self._executor.submit(
-                            (job.serial, self._order[name]),
+                            (job.serial, self._rank[name]),
                             partial(self._prepare, job, stage, self._view(stage, job.available)),
                         )
                         job.preparing.add(name)
@@ -413,7 +419,7 @@ class Pipeline:
                     continue
                 view = self._view(stage, job.available)
                 self._executor.submit(
-                    (job.serial, self._order[name]), partial(self._run_job_stage, job, stage, view)
+                    (job.serial, self._rank[name]), partial(self._run_job_stage, job, stage, view)
                 )
                 job.started.add(name)
                 self._running += 1
@@ -462,11 +468,30 @@ class Pipeline:
                 else:
                     job.finished[stage.name] = run
                     job.available.update(run.outputs)
+                    if self._critical_path:
+                        self._update_rank(stage.name, run.cpu_ms, len(job.finished))
                 self._schedule()
             except BaseException as exc:  # e.g. workers shut down: fail the frame, never hang
                 job.failure = job.failure or exc
             finally:
                 self._cond.notify_all()
+
+    def _update_rank(self, name: str, cpu_ms: float, finished: int) -> None:
+        """Fold one run's thread CPU into the stage's mean cost; once a frame has finished
+        every stage, re-rank: a stage's path is its cost plus the longest path of the stages
+        that read its outputs (ties: table order). Under ``_cond``."""
+        old = self._cost.get(name)
+        self._cost[name] = cpu_ms if old is None else 0.9 * old + 0.1 * cpu_ms
+        if finished < len(self.stages):
+            return
+        path: dict[str, float] = {}
+        for stage in reversed(self.stages):  # readers come after the stages they read
+            readers = [n for n, deps in self._deps.items() if stage.name in deps]
+            path[stage.name] = self._cost.get(stage.name, 0.0) + max(
+                (path[n] for n in readers), default=0.0
+            )
+        ranked = sorted(self._order, key=lambda n: (-path[n], self._order[n]))
+        self._rank = {n: i for i, n in enumerate(ranked)}
 
     def _view(self, stage: Stage, available: Mapping[str, Any]) -> dict[str, Any]:
         view = {t: available[t] for t in stage.inputs}

@@ -38,13 +38,13 @@ def _run(config, frames: int = 5) -> list[dict[str, bytes]]:
     return out
 
 
-
 def _submit_all(pipeline: Pipeline, frames: list) -> list:
     """Submit every source frame at once (they all run in flight); returns the jobs."""
     return [
         pipeline.submit(FrameContext(f.index, f.timestamp_ns), frame_messages(f, "16UC1"))
         for f in frames
     ]
+
 
 def test_concurrent_schedule_gives_the_sequential_outputs() -> None:
     sequential = _run(make_config(("recorder.concurrent=false",)))
@@ -65,6 +65,44 @@ def test_concurrent_schedule_gives_the_sequential_outputs() -> None:
         .mean_lab
     )
     assert combined.shape == (4,) and combined[3] > 0
+
+
+def test_critical_path_schedule_gives_the_table_schedule_outputs() -> None:
+    """Only the order in which workers pick ready stages changes: outputs do not."""
+    table = _run(make_config(("recorder.schedule=table", "recorder.workers=3")), frames=6)
+    critical = _run(
+        make_config(
+            ("recorder.schedule=critical_path", "recorder.workers=2", "depthsum.delay_s=0.01")
+        ),
+        frames=6,
+    )
+    assert table == critical
+
+
+def _longest_path(name: str, cost: dict[str, float], deps: dict[str, set[str]]) -> float:
+    """Every path from ``name`` to a stage nobody reads, enumerated: the costliest one."""
+    readers = [n for n, d in deps.items() if name in d]
+    return cost[name] + max((_longest_path(r, cost, deps) for r in readers), default=0.0)
+
+
+def test_critical_path_ranks_the_longest_remaining_cpu_first() -> None:
+    from inseg_log.config import build_config
+    from inseg_log.stages.table import STAGE_TABLE
+
+    cost = {"surface": 1.4, "slam": 24.0, "slic": 15.0, "merge": 2.5, "segmap": 12.7,
+            "unet": 19.5, "entropy": 2.4, "pool": 2.4, "good": 4.6, "features": 2.4,
+            "cluster": 4.8}  # fmt: skip
+    with Pipeline(STAGE_TABLE, build_config(overrides=["recorder.schedule=critical_path"])) as p:
+        names = [s.name for s in p.stages]
+        assert p._rank == {n: i for i, n in enumerate(names)}  # before any cost: table order
+        for n in names:
+            p._update_rank(n, cost[n], finished=0)  # a frame half done: no re-ranking yet
+        assert p._rank == {n: i for i, n in enumerate(names)}
+        p._update_rank("cluster", cost["cluster"], finished=len(names))  # the frame's end
+        # the running mean: cluster's second observation of the same cost keeps it
+        expected = sorted(names, key=lambda n: (-_longest_path(n, cost, p._deps), names.index(n)))
+        assert sorted(p._rank, key=p._rank.get) == expected
+        assert expected[:4] == ["slam", "slic", "surface", "unet"]  # the U-Net before merging
 
 
 def test_independent_stages_run_in_parallel_threads() -> None:
