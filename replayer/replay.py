@@ -721,13 +721,21 @@ class Replayer:
             queued.popleft().result()
 
 
+#: Fewest frames a concurrent replay keeps in flight. A replay's stages are cheap and its frames
+#: many: with two in flight a worker that has prepared the next frame's clustering waits for
+#: this frame's step; with four both workers stay busy (7-Scenes sample, replay from `cluster`:
+#: 3.7 against 4.5-5.0 ms a frame; six: no faster; docs/results.md, issue 15 session 7).
+REPLAY_MIN_IN_FLIGHT = 4
+
+
 def replay_depth(config: Any) -> int:
     """Frames a replay keeps in flight: the recording's ``recorder.frames_in_flight``, and at
-    least one per stage worker so that the workers can prepare the next frames (a replay's
-    stages are cheap, its frames many)."""
+    least ``REPLAY_MIN_IN_FLIGHT`` (one at a time when the recording's stages ran
+    sequentially, ``recorder.concurrent=false``)."""
     rec = config.recorder
-    workers = rec.workers if rec.concurrent else 1
-    return max(1, rec.frames_in_flight, workers)
+    if not rec.concurrent:
+        return max(1, rec.frames_in_flight)
+    return max(rec.frames_in_flight, rec.workers, REPLAY_MIN_IN_FLIGHT)
 
 
 #: Replayed frames whose messages may wait for the writer thread (their memory is bounded by
