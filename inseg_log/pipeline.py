@@ -102,9 +102,10 @@ class FrameJob:
 
 
 class StageWorkers:
-    """Worker threads that run the most urgent ready stage first: the oldest frame's, then in
-    table order. (A first-in first-out pool lets the next frame's network, SLAM and SLIC hold
-    every worker while this frame's label map, GOOD, features and clustering wait in line.)
+    """Worker threads that run the most urgent ready stage first: the oldest frame's, then by
+    the pipeline's rank of its stages (table order, or the critical path first: see
+    ``recorder.schedule``). (A first-in first-out pool lets the next frame's network, SLAM and
+    SLIC hold every worker while this frame's label map, GOOD, features and clustering wait.)
 
     Args:
         count: threads.
@@ -258,7 +259,8 @@ class Pipeline:
         self._order = {stage.name: i for i, stage in enumerate(self.stages)}
         # Order of a frame's ready stages: table order, or (``recorder.schedule =
         # "critical_path"``) the longest remaining path first, by each stage's thread CPU
-        # (a running mean, updated as frames end). Scheduling only: outputs never depend on it.
+        # (an exponential moving average, prepare-ahead part included, re-ranked as frames end).
+        # Scheduling only: outputs never depend on it.
         self._critical_path = config.recorder.schedule == "critical_path"
         self._cost: dict[str, float] = {}
         self._rank = dict(self._order)
@@ -477,7 +479,8 @@ class Pipeline:
                 self._cond.notify_all()
 
     def _update_rank(self, name: str, cpu_ms: float, finished: int) -> None:
-        """Fold one run's thread CPU into the stage's mean cost; once a frame has finished
+        """Fold one run's thread CPU into the stage's cost (an exponential moving average, weight
+        0.1, seeded by its first run); once a frame has finished
         every stage, re-rank: a stage's path is its cost plus the longest path of the stages
         that read its outputs (ties: table order). Under ``_cond``."""
         old = self._cost.get(name)

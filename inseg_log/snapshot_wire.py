@@ -26,6 +26,7 @@ from inseg_log.schemas.inseg.v1.pipeline_pb2 import StateSnapshot
 _SNAPSHOT_ARRAYS = bytes([(3 << 3) | 2])  # StateSnapshot.arrays = 3
 _NAMED_ARRAY = bytes([(2 << 3) | 2])  # NamedArray.array = 2
 _NDARRAY_DATA = bytes([(3 << 3) | 2])  # NdArray.data = 3
+_PROTOBUF_LIMIT = 2**31 - 1  # bytes: the largest message protobuf serializes or parses
 
 
 def _varint(value: int) -> bytes:
@@ -96,6 +97,12 @@ def state_snapshot_bytes(
         named = [NamedArray(name=name).SerializeToString(), _NAMED_ARRAY, b"", *nd]
         named[2] = _varint(_size(nd))
         parts += [_SNAPSHOT_ARRAYS, _varint(_size(named)), *named]
+    size = _size(parts)
+    if size > _PROTOBUF_LIMIT:  # protobuf's own serializer refuses such a message too
+        raise ValueError(
+            f"the state snapshot of stage {stage} is {size} bytes: protobuf messages are "
+            f"limited to {_PROTOBUF_LIMIT} bytes"
+        )
     return b"".join(parts)
 
 

@@ -299,7 +299,7 @@ class ReplaySummary:
 
 
 def changed_run_facts(source: RunManifest, extras: dict[str, Any]) -> list[str]:
-    """"field: recorded -> now" for each run extra that is also a manifest field (set by a
+    """ "field: recorded -> now" for each run extra that is also a manifest field (set by a
     stage when it starts, e.g. ``checkpoint_sha256``, ``unet_runtime``) and differs from the
     recording's value; facts the recording did not have are not compared."""
     out = []
@@ -729,11 +729,12 @@ REPLAY_MIN_IN_FLIGHT = 4
 
 
 def replay_depth(config: Any) -> int:
-    """Frames a replay keeps in flight: the recording's ``recorder.frames_in_flight``, and at
-    least ``REPLAY_MIN_IN_FLIGHT`` (one at a time when the recording's stages ran
-    sequentially, ``recorder.concurrent=false``)."""
+    """Frames a replay keeps in flight: the recording's ``recorder.frames_in_flight`` and
+    ``recorder.workers``, and at least ``REPLAY_MIN_IN_FLIGHT``; without stage workers
+    (``recorder.concurrent=false`` or one worker: each frame runs inside ``submit``) only
+    ``recorder.frames_in_flight``, since nothing could be prepared ahead."""
     rec = config.recorder
-    if not rec.concurrent:
+    if not rec.concurrent or rec.workers <= 1:
         return max(1, rec.frames_in_flight)
     return max(rec.frames_in_flight, rec.workers, REPLAY_MIN_IN_FLIGHT)
 

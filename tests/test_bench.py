@@ -139,7 +139,7 @@ def test_bench_json_has_every_key_with_sane_values(
     assert js["replay"]["cluster"]["chunks_copied"] > 0
     assert js["replay"]["cluster"]["chunks_unpacked"] == 0
     assert js["replay"]["cluster"]["ms_per_frame"] == js["replay_cluster_ms_per_frame"]
-    assert js["replay"]["cluster"]["frames_in_flight"] >= 2  # recorder.workers: 3
+    assert js["replay"]["cluster"]["frames_in_flight"] >= 2  # replay.REPLAY_MIN_IN_FLIGHT: 4
     assert all(len(r["load_1min"]) == 2 for r in js["replay"].values())
     assert len(js["load_average"]) == 2
     assert js["unet_runtime"].split()[0] in ("onnxruntime", "torch")

@@ -68,15 +68,29 @@ def test_concurrent_schedule_gives_the_sequential_outputs() -> None:
 
 
 def test_critical_path_schedule_gives_the_table_schedule_outputs() -> None:
-    """Only the order in which workers pick ready stages changes: outputs do not."""
-    table = _run(make_config(("recorder.schedule=table", "recorder.workers=3")), frames=6)
-    critical = _run(
-        make_config(
-            ("recorder.schedule=critical_path", "recorder.workers=2", "depthsum.delay_s=0.01")
-        ),
-        frames=6,
+    """Only the order in which workers pick ready stages changes: outputs do not (frames in
+    flight, fewer workers than ready stages, a slow stage that the critical path reorders)."""
+    frames = list(TinySource(8))
+
+    def outputs(*overrides: str) -> list[dict[str, bytes]]:
+        with Pipeline(TEST_TABLE, make_config(overrides)) as pipeline:
+            items = (
+                (FrameContext(f.index, f.timestamp_ns), frame_messages(f, "16UC1")) for f in frames
+            )
+            return [
+                {t: m.SerializeToString() for t, m in r.outputs().items()}
+                for r in pipeline.stream(items)
+            ]
+
+    sequential = outputs("recorder.concurrent=false")
+    table = outputs("recorder.schedule=table", "recorder.workers=3", "recorder.frames_in_flight=3")
+    critical = outputs(
+        "recorder.schedule=critical_path",
+        "recorder.workers=2",
+        "recorder.frames_in_flight=3",
+        "depthsum.delay_s=0.01",
     )
-    assert table == critical
+    assert sequential == table == critical and len(critical) == len(frames)
 
 
 def _longest_path(name: str, cost: dict[str, float], deps: dict[str, set[str]]) -> float:

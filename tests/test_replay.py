@@ -296,3 +296,14 @@ def test_never_overwrites_without_force_nor_the_input(
 def test_config_errors_are_config_errors(original: Path, tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="known stages"):
         replay(original, tmp_path / "o.mcap", "slic", stage_classes=REPLAY_TABLE)
+
+
+def test_replay_depth_keeps_the_workers_busy_only_when_there_are_workers() -> None:
+    from inseg_log.config import build_config
+    from inseg_log.replayer.replay import REPLAY_MIN_IN_FLIGHT, replay_depth
+
+    assert replay_depth(build_config()) == max(REPLAY_MIN_IN_FLIGHT, 2)
+    assert replay_depth(build_config(overrides=["recorder.frames_in_flight=6"])) == 6
+    assert replay_depth(build_config(overrides=["recorder.workers=5"])) == 5
+    for sequential in (["recorder.concurrent=false"], ["recorder.workers=1"]):
+        assert replay_depth(build_config(overrides=sequential)) == 2  # frames_in_flight

@@ -103,6 +103,26 @@ def test_snapshot_restore_continues_bit_for_bit(room_frames):
         np.testing.assert_array_equal(sa[k], sb[k], err_msg=k)
 
 
+def test_restore_takes_snapshots_that_still_hold_voxel_label_buffers(room_frames):
+    """Recordings made before session 7 stored per-voxel ``map/label`` and ``map/label_conf``
+    arrays (nothing read them); such a snapshot restores and continues bit for bit."""
+    frames = room_frames[:5]
+    full = DenseSlam(CFG)
+    run(full, frames[:3], gt_every=False)
+    state = full.snapshot()
+    assert "map/label" not in state and {"map/tsdf", "map/weight"} <= state.keys()
+    old = dict(state)
+    old["map/label"] = np.zeros(state["map/tsdf"].shape, np.int32)
+    old["map/label_conf"] = np.zeros(state["map/tsdf"].shape, np.float32)
+    resumed = DenseSlam(CFG)
+    resumed.restore(old)
+    for a, b in zip(
+        run(full, frames[3:], gt_every=False), run(resumed, frames[3:], gt_every=False), strict=True
+    ):
+        np.testing.assert_array_equal(a.pose, b.pose)
+        np.testing.assert_array_equal(a.model.depth, b.model.depth)
+
+
 def test_runs_are_deterministic(room_frames):
     a = run(DenseSlam(CFG), room_frames[:5], gt_every=False)
     b = run(DenseSlam(CFG), room_frames[:5], gt_every=False)

@@ -23,7 +23,7 @@ def _protobuf_bytes(frame: int, stamp: int, stage: str, state: dict) -> bytes:
 
 
 def _state(rng: np.random.Generator) -> dict[str, np.ndarray]:
-    big = rng.standard_normal((300, 8, 8, 8)).astype(np.float32)  # > 2**21 bytes: 4-byte varint
+    big = rng.standard_normal((1100, 8, 8, 8)).astype(np.float32)  # > 2**21 B: 4-byte varint
     return {
         "map/tsdf": big,
         "scalar_i8": np.array(7, np.int64),
@@ -56,6 +56,15 @@ def test_empty_state_and_bad_dtype() -> None:
     assert state_snapshot_bytes(3, 4, "cluster", {}) == _protobuf_bytes(3, 4, "cluster", {})
     with pytest.raises(TypeError, match="cannot pack"):
         state_snapshot_bytes(0, 0, "x", {"s": np.array(["a"])})
+
+
+def test_a_snapshot_over_protobufs_limit_is_refused(monkeypatch) -> None:
+    import inseg_log.snapshot_wire as wire
+
+    monkeypatch.setattr(wire, "_PROTOBUF_LIMIT", 1000)
+    with pytest.raises(ValueError, match="limited to 1000 bytes"):
+        state_snapshot_bytes(0, 0, "slam", {"a": np.zeros(300, np.float32)})
+    assert state_snapshot_bytes(0, 0, "slam", {"a": np.zeros(10, np.float32)})
 
 
 def test_writer_takes_the_serialized_message(tmp_path) -> None:
