@@ -46,6 +46,18 @@ def _submit_all(pipeline: Pipeline, frames: list) -> list:
     ]
 
 
+def _streamed(frames: list, overrides: tuple[str, ...]) -> list[dict[str, bytes]]:
+    """Serialized outputs of ``frames`` streamed through the test table (frames in flight)."""
+    with Pipeline(TEST_TABLE, make_config(overrides)) as pipeline:
+        items = (
+            (FrameContext(f.index, f.timestamp_ns), frame_messages(f, "16UC1")) for f in frames
+        )
+        return [
+            {t: m.SerializeToString() for t, m in r.outputs().items()}
+            for r in pipeline.stream(items)
+        ]
+
+
 def test_concurrent_schedule_gives_the_sequential_outputs() -> None:
     sequential = _run(make_config(("recorder.concurrent=false",)))
     concurrent = _run(
@@ -73,14 +85,7 @@ def test_critical_path_schedule_gives_the_table_schedule_outputs() -> None:
     frames = list(TinySource(8))
 
     def outputs(*overrides: str) -> list[dict[str, bytes]]:
-        with Pipeline(TEST_TABLE, make_config(overrides)) as pipeline:
-            items = (
-                (FrameContext(f.index, f.timestamp_ns), frame_messages(f, "16UC1")) for f in frames
-            )
-            return [
-                {t: m.SerializeToString() for t, m in r.outputs().items()}
-                for r in pipeline.stream(items)
-            ]
+        return _streamed(frames, overrides)
 
     sequential = outputs("recorder.concurrent=false")
     table = outputs("recorder.schedule=table", "recorder.workers=3", "recorder.frames_in_flight=3")
@@ -193,15 +198,7 @@ def test_frames_in_flight_overlap_and_give_the_frame_by_frame_outputs(
     frames = list(TinySource(8))
 
     def outputs(*overrides: str) -> list[dict[str, bytes]]:
-        config = make_config(("recorder.workers=3", "depthsum.delay_s=0.01", *overrides))
-        with Pipeline(TEST_TABLE, config) as pipeline:
-            items = (
-                (FrameContext(f.index, f.timestamp_ns), frame_messages(f, "16UC1")) for f in frames
-            )
-            return [
-                {t: m.SerializeToString() for t, m in r.outputs().items()}
-                for r in pipeline.stream(items)
-            ]
+        return _streamed(frames, ("recorder.workers=3", "depthsum.delay_s=0.01", *overrides))
 
     one = outputs("recorder.frames_in_flight=1")
     monkeypatch.setattr(Pipeline, "_run_stage", timed)
