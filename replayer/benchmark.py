@@ -136,8 +136,38 @@ class FrameList:
         return dict(self._description)
 
 
-def load_frames(spec: str, width: int, height: int, frames: int | None) -> FrameList:
-    """Read (or render) the first ``frames`` frames of the source ``spec`` into memory."""
+def ping_pong(frames: Sequence[Frame], count: int) -> list[Frame]:
+    """``count`` frames played forward and back (0 .. n-1, n-2 .. 0, 1 .. n-1, ...): a sequence
+    as long as needed from a short one, with continuous camera motion (a jump back to frame 0
+    would be a tracking loss, not map growth).
+
+    Frames are renumbered 0 .. count-1 and restamped at the sequence's median frame period
+    (1/30 s for a single frame); their arrays, intrinsics and ground truth are shared, not
+    copied. With ``count`` <= n the first ``count`` frames are returned as they are.
+    """
+    frames = list(frames)
+    n = len(frames)
+    if count <= n or n == 0:
+        return frames[:count]
+    if n == 1:
+        order = [0] * count
+    else:
+        period = 2 * (n - 1)
+        order = [p if p < n else period - p for p in (i % period for i in range(count))]
+    stamps = np.diff([f.timestamp_ns for f in frames])
+    step = int(np.median(stamps)) if stamps.size and np.median(stamps) > 0 else 33_333_333
+    start = frames[0].timestamp_ns
+    return [
+        dataclasses.replace(frames[k], index=i, timestamp_ns=start + i * step)
+        for i, k in enumerate(order)
+    ]
+
+
+def load_frames(
+    spec: str, width: int, height: int, frames: int | None, loop: bool = False
+) -> FrameList:
+    """Read (or render) the first ``frames`` frames of the source ``spec`` into memory; with
+    ``loop`` a shorter source is played forward and back up to ``frames`` (:func:`ping_pong`)."""
     from inseg_log.errors import InputError
     from inseg_log.sources.spec import open_source
 
@@ -147,6 +177,9 @@ def load_frames(spec: str, width: int, height: int, frames: int | None) -> Frame
     loaded = FrameList(list(source), source.describe())
     if not len(loaded):
         raise InputError(f"{spec}: the source has no frames")
+    if loop and frames is not None and len(loaded) < frames:
+        description = {**loaded.describe(), "ping_pong_of": len(loaded)}
+        loaded = FrameList(ping_pong(loaded.frames, frames), description)
     return loaded
 
 
@@ -775,6 +808,7 @@ def run_bench(
     progress: Callable[[str], None] | None = None,
     unrecorded: bool = True,
     replay_from: Sequence[str] = ("cluster", "features"),
+    loop: bool = False,
 ) -> BenchResult:
     """Measure the pipeline on ``spec`` (see the module docstring).
 
@@ -792,7 +826,7 @@ def run_bench(
 
     say = progress or (lambda _text: None)
     cam = config.camera
-    loaded = load_frames(spec, cam.width, cam.height, frames)
+    loaded = load_frames(spec, cam.width, cam.height, frames, loop=loop)
     say(f"loaded {len(loaded)} frames of {spec}")
     out_dir.mkdir(parents=True, exist_ok=True)
     recording = out_dir / "bench.mcap"
@@ -800,12 +834,13 @@ def run_bench(
     # Without recording both before and after the recorded run, so that drifting load from
     # other processes or late warm-up effects do not bias the overhead ratio one way.
     load = [_load()]
-    in_memory = sum(
-        a.nbytes
+    held = {  # by identity: a looped source's frames share their arrays
+        id(a): a
         for f in loaded.frames
         for a in (getattr(f, k.name) for k in dataclasses.fields(f))
         if isinstance(a, np.ndarray)
-    )
+    }
+    in_memory = sum(a.nbytes for a in held.values())
     if unrecorded:
         say(f"without recording: {len(loaded)} frames")
         before = _unrecorded_run(loaded, config, min(warmup, len(loaded)))

@@ -71,7 +71,8 @@ def test_bench_json_has_every_key_with_sane_values(
     out, plot = tmp_path / "bench.json", tmp_path / "time.png"
     result = cli(
         "bench",
-        "synthetic:seed=3",
+        "synthetic:seed=3,frames=3",  # played forward and back to 4 frames (--loop)
+        "--loop",
         "--frames",
         "4",
         "--warmup",
@@ -92,7 +93,7 @@ def test_bench_json_has_every_key_with_sane_values(
     assert result.returncode == 0, result.stderr
     assert "Deep feature extraction" in result.stdout
     js = json.loads(out.read_text())
-    assert js["frames"] == 4
+    assert js["frames"] == 4 and "loaded 4 frames" in result.stderr
     assert set(js["stages"]) == {cls.name for cls in STAGE_TABLE}
     for name, stage in js["stages"].items():
         assert 0 < stage["median_ms"] <= stage["p90_ms"] <= stage["max_ms"], name
@@ -173,3 +174,31 @@ def test_bench_bad_input_one_line_exit_2(cli, args: list[str], message: str) -> 
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], result.stderr
+
+
+def test_ping_pong_plays_a_short_sequence_forward_and_back() -> None:
+    from inseg_log.frame import Frame, Intrinsics
+    from inseg_log.replayer.benchmark import ping_pong
+
+    k = Intrinsics(fx=100.0, fy=100.0, cx=8.0, cy=6.0, width=16, height=12)
+    frames = [
+        Frame(
+            index=i,
+            timestamp_ns=5_000 + 40_000 * i,
+            color=np.full((12, 16, 3), i, np.uint8),
+            depth=np.full((12, 16), 1.0 + i, np.float32),
+            intrinsics=k,
+            gt_pose=np.eye(4) * (i + 1),
+        )
+        for i in range(4)
+    ]
+    out = ping_pong(frames, 11)
+    assert [int(f.color[0, 0, 0]) for f in out] == [0, 1, 2, 3, 2, 1, 0, 1, 2, 3, 2]
+    assert [f.index for f in out] == list(range(11))
+    assert [f.timestamp_ns for f in out] == [5_000 + 40_000 * i for i in range(11)]
+    assert out[4].depth is frames[2].depth and out[4].gt_pose is frames[2].gt_pose  # shared
+    assert frames[2].index == 2  # the originals are untouched
+    assert ping_pong(frames, 3) == frames[:3]
+    single = ping_pong(frames[:1], 3)
+    assert [f.index for f in single] == [0, 1, 2] and single[2].color is frames[0].color
+    assert [f.timestamp_ns for f in single] == [5_000, 5_000 + 33_333_333, 5_000 + 66_666_666]

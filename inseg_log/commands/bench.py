@@ -47,6 +47,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=2,
         help="unmeasured warm-up frames before the runs (default 2)",
     )
+    parser.add_argument(
+        "--loop",
+        action="store_true",
+        help="a source shorter than --frames is played forward and back up to --frames "
+        "(0..n-1, n-2..0, ...: continuous motion; for the growth window on short real sequences)",
+    )
     parser.add_argument("--no-replay", action="store_true", help="skip the replay measurements")
     parser.add_argument(
         "--replay-from",
@@ -97,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
             progress=lambda text: print(text, file=sys.stderr, flush=True),
             unrecorded=not args.no_unrecorded,
             replay_from=stages,
+            loop=args.loop,
         )
         js = result.to_json()
         device = js["device"] + (f" ({js['cuda_device']})" if js["cuda_device"] else "")
