@@ -264,6 +264,9 @@ class Pipeline:
         self._critical_path = config.recorder.schedule == "critical_path"
         self._cost: dict[str, float] = {}
         self._rank = dict(self._order)
+        self._readers = {
+            s.name: [n for n, deps in self._deps.items() if s.name in deps] for s in self.stages
+        }
 
     @staticmethod
     def _all_inputs(stage: Stage | type[Stage]) -> tuple[str, ...]:
@@ -489,9 +492,8 @@ class Pipeline:
             return
         path: dict[str, float] = {}
         for stage in reversed(self.stages):  # readers come after the stages they read
-            readers = [n for n, deps in self._deps.items() if stage.name in deps]
             path[stage.name] = self._cost.get(stage.name, 0.0) + max(
-                (path[n] for n in readers), default=0.0
+                (path[n] for n in self._readers[stage.name]), default=0.0
             )
         ranked = sorted(self._order, key=lambda n: (-path[n], self._order[n]))
         self._rank = {n: i for i, n in enumerate(ranked)}

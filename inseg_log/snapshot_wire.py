@@ -94,8 +94,7 @@ def state_snapshot_bytes(
         nd = [NdArray(dtype=array.dtype.str, shape=list(array.shape)).SerializeToString()]
         if len(payload):  # proto3 leaves an empty bytes field out
             nd += [_NDARRAY_DATA, _varint(len(payload)), payload]
-        named = [NamedArray(name=name).SerializeToString(), _NAMED_ARRAY, b"", *nd]
-        named[2] = _varint(_size(nd))
+        named = [NamedArray(name=name).SerializeToString(), _NAMED_ARRAY, _varint(_size(nd)), *nd]
         parts += [_SNAPSHOT_ARRAYS, _varint(_size(named)), *named]
     size = _size(parts)
     if size > _PROTOBUF_LIMIT:  # protobuf's own serializer refuses such a message too
