@@ -231,7 +231,9 @@ def test_a_corrupt_checkpoint_is_one_line_and_exit_2(
     junk.write_bytes(b"not a checkpoint")
     cut = tmp_path / "cut.pt"
     cut.write_bytes(BUILTIN_CHECKPOINT.read_bytes()[:5000])
-    for path in (junk, cut):
+    text = tmp_path / "text.pt"  # the weights-only unpickler raised IndexError on this one
+    text.write_text("root:x:0:0:root:/root:/bin/bash\ndaemon:x:1:1::/usr/sbin:/bin/sh\n")
+    for path in (junk, cut, text):
         with pytest.raises(ValueError, match="not a readable checkpoint") as info:
             load_checkpoint(path)
         assert "\n" not in str(info.value)

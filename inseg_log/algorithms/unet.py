@@ -40,7 +40,6 @@ break any CPU op used here; the training loop enables it while it runs.
 from __future__ import annotations
 
 import hashlib
-import pickle
 import warnings
 from pathlib import Path
 from typing import Any, Literal
@@ -312,7 +311,9 @@ def load_checkpoint(path: Path) -> tuple[UNet, dict[str, Any]]:
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError) as exc:  # not torch, or cut
+    except Exception as exc:  # torch's unpickler fails on junk in many ways: UnpicklingError,
+        # RuntimeError, EOFError, OSError for a cut file; IndexError, KeyError, ... for a text
+        # file. Any of them means "not a checkpoint we can read"
         raise ValueError(f"{path} is not a readable checkpoint ({type(exc).__name__})") from None
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(
