@@ -6,12 +6,14 @@ import argparse
 import itertools
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 from inseg_log.errors import ConfigError, InputError, OutputError
 
 #: Fewer adaptation frames than this get a note: per-batch statistics of a handful of views are
-#: noisy (AdaBN estimates them over the whole target domain).
+#: noisy (AdaBN means statistics of the target domain, not of a few views).
 FEW_FRAMES = 32
 
 
@@ -58,86 +60,108 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
 
 
-def _load_init(name: str):  # type: ignore[no-untyped-def]
-    from inseg_log.algorithms.unet import file_sha256, load_checkpoint
+def _init_path(name: str) -> Path:
+    """The checkpoint file ``--init`` names (a shipped network's name or a path)."""
     from inseg_log.stages.unet import BUILTIN_CHECKPOINTS
 
     path = BUILTIN_CHECKPOINTS.get(name) or Path(name)
     if not path.is_file():
         raise InputError(
-            f"--init: no checkpoint at {path} (builtin, builtin-rgb, "
-            "builtin-geometry or a .pt file)"
+            f"--init: no checkpoint at {path} (builtin, builtin-rgb, builtin-geometry or a .pt "
+            "file)"
         )
+    return path
+
+
+def _frames(args: argparse.Namespace, counts: list[int]) -> Iterator[Any]:
+    """The frames of every source in turn (``--frames``, ``--every``), counted in ``counts``;
+    a source that cannot give a frame, gives none, or never ends is a one-line error."""
+    from inseg_log.sources.errors import SourceError
+    from inseg_log.sources.spec import open_source
+
+    for spec in args.sources:
+        source = open_source(spec, args.width, args.height, frames=args.frames)
+        if getattr(source, "live", False) and args.frames is None:
+            raise ConfigError(f"{spec} is a live camera: pass --frames N to say when to stop")
+        counts.append(0)
+        try:
+            for frame in itertools.islice(source, 0, args.frames, args.every):
+                counts[-1] += 1
+                yield frame
+        except SourceError as exc:
+            raise InputError(f"{spec}: {exc}") from None
+        if counts[-1] == 0:
+            raise InputError(f"no frames in {spec}")
+
+
+def _save(checkpoint: dict[str, Any], path: Path) -> None:
+    """Write ``checkpoint`` atomically (a temporary file renamed into place; the folder is
+    created). Through a file object, so the archive's inner name is fixed and the same
+    checkpoint gives the same bytes (torch names it after the file name otherwise)."""
+    import torch
+
+    from inseg_log.recorder.writer import temporary_path
+
+    tmp = temporary_path(path)
     try:
-        model, checkpoint = load_checkpoint(path)
-    except ValueError as exc:
-        raise InputError(f"--init: {exc}") from None
-    return model, checkpoint, path, file_sha256(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as handle:
+            torch.save(checkpoint, handle)
+        os.replace(tmp, path)
+    except (OSError, RuntimeError) as exc:  # torch reports a failed write as RuntimeError
+        raise OutputError(f"cannot write {path}: {getattr(exc, 'strerror', None) or exc}") from None
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
-    from inseg_log.recorder.writer import check_output, temporary_path
-    from inseg_log.sources.spec import open_source, parse_spec
+    from inseg_log.algorithms.unet import file_sha256, load_checkpoint
+    from inseg_log.config import MAX_SIDE, MIN_SIDE
+    from inseg_log.recorder.writer import check_output
+    from inseg_log.sources.spec import parse_spec
+    from inseg_log.stages.unet import BUILTIN_CHECKPOINTS
     from inseg_log.training.adapt import adapt_batch_norm, adapted_checkpoint, frame_inputs
 
     if args.frames is not None and args.frames < 1:
         raise ConfigError(f"--frames must be >= 1, got {args.frames}")
     if args.every < 1:
         raise ConfigError(f"--every must be >= 1, got {args.every}")
-    if args.width < 16 or args.height < 16:
-        raise ConfigError(f"--width and --height must be >= 16, got {args.width}x{args.height}")
-    paths = [parse_spec(s)[1] for s in args.sources]
-    check_output(args.output, args.force, inputs=[p for p in paths if p])
-    model, checkpoint, init_path, init_sha = _load_init(args.init)
-    counts: list[int] = []
-
-    def frames():  # type: ignore[no-untyped-def]
-        for spec in args.sources:
-            source = open_source(spec, args.width, args.height, frames=args.frames)
-            counts.append(0)
-            for frame in itertools.islice(source, 0, args.frames, args.every):
-                counts[-1] += 1
-                yield frame
-
+    if not all(MIN_SIDE <= side <= MAX_SIDE for side in (args.width, args.height)):
+        raise ConfigError(
+            f"--width and --height must be {MIN_SIDE}-{MAX_SIDE}, got {args.width}x{args.height}"
+        )
+    init_path = _init_path(args.init)
+    inputs: list[Path | str] = [p for p in (parse_spec(s)[1] for s in args.sources) if p]
+    check_output(args.output, args.force, inputs=[*inputs, init_path])
     try:
-        used = adapt_batch_norm(model, frame_inputs(frames(), model))
+        model, checkpoint = load_checkpoint(init_path)
     except ValueError as exc:
-        raise InputError(f"inseg-log adapt: {exc}") from None
-    empty = [s for s, n in zip(args.sources, counts, strict=False) if n == 0]
-    if empty:
-        raise InputError(f"inseg-log adapt: no frames in {empty[0]}")
-    out = adapted_checkpoint(
-        checkpoint,
-        model,
-        {
-            "sources": list(args.sources),
-            "frames": used,
-            "frames_per_source": counts,
-            "every": args.every,
-            "size": [args.width, args.height],
-            "init": args.init if args.init.startswith("builtin") else str(init_path),
-            "init_sha256": init_sha,
-        },
-    )
-    tmp = temporary_path(args.output)
+        raise InputError(f"--init: {exc}") from None
+    counts: list[int] = []
     try:
-        torch.save(out, tmp)
-        os.replace(tmp, args.output)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise OutputError(f"cannot write {args.output}: {exc.strerror or exc}") from None
+        used = adapt_batch_norm(model, frame_inputs(_frames(args, counts), model))
+    except ValueError as exc:  # frames of different sizes, or too small for the network
+        raise InputError(str(exc)) from None
+    record = {
+        "sources": list(args.sources),
+        "frames": used,
+        "frames_per_source": counts,
+        "every": args.every,
+        "size": [args.width, args.height],
+        "init": args.init if args.init in BUILTIN_CHECKPOINTS else str(init_path),
+        "init_sha256": file_sha256(init_path),
+    }
+    _save(adapted_checkpoint(checkpoint, model, record), args.output)
+    plural = "s" if used != 1 else ""
     per_source = ", ".join(f"{n} of {s}" for s, n in zip(args.sources, counts, strict=True))
     print(
         f"wrote {args.output}: batch-norm statistics of {args.init} re-estimated on {used} "
-        f"frame{'s' if used != 1 else ''} ({per_source})"
+        f"frame{plural} ({per_source})"
     )
     if used < FEW_FRAMES:
         print(
-            f"inseg-log adapt: note: only {used} frame{'s' if used != 1 else ''}: the statistics "
-            f"are those of very few views (a few hundred frames of the camera moving through a "
-            "room are better)",
+            f"inseg-log adapt: note: only {used} frame{plural}: the statistics are those of very "
+            "few views (a few hundred frames of the camera moving through a room are better)",
             file=sys.stderr,
         )
     print(f"use it: inseg-log record SOURCE --set unet.checkpoint={args.output} -o run.mcap")

@@ -52,18 +52,25 @@ def adapt_batch_norm(
         inputs: (C, H, W) float32 network inputs (``frame_inputs``), all of one size, in order.
         batch_size: frames per forward pass.
 
-    Each layer's running mean becomes the average of the per-batch means of its input, and its
-    running variance the average of the per-batch (unbiased) variances (``momentum=None``, i.e.
-    PyTorch's cumulative average, over batches of ``batch_size`` frames; the last may be
-    smaller). The model is returned to eval mode. Returns the number of frames used; raises
-    ValueError when there is none or when two differ in shape.
+    The frames go through the network in batches of ``batch_size`` in order (a shorter
+    remainder joins the last full batch, so no batch is smaller than ``batch_size`` unless all
+    frames are fewer). Each layer's running mean becomes the average of its per-batch means and
+    its running variance the average of its per-batch (unbiased) variances: PyTorch's
+    cumulative average (``momentum=None``). That variance is the within-batch one, a few per cent
+    below the variance over all frames when consecutive frames look alike. The model is left in
+    eval mode with its momenta as they were. Returns the number of frames used; raises
+    ValueError (the statistics then unchanged) when there is none or two differ in shape.
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     layers = batch_norm_layers(model)
     if not layers:
         raise ValueError("the network has no batch-norm layers to adapt")
-    saved = [layer.momentum for layer in layers]
+    saved = [
+        (layer.momentum, layer.running_mean.clone(), layer.running_var.clone(),
+         layer.num_batches_tracked.clone())
+        for layer in layers
+    ]  # fmt: skip
     for layer in layers:
         layer.reset_running_stats()
         layer.momentum = None  # cumulative average over the batches
@@ -72,31 +79,36 @@ def adapt_batch_norm(
         layer.train()
     used = 0
     shape: tuple[int, ...] | None = None
-    batch: list[np.ndarray] = []
+    pending: list[np.ndarray] = []
 
-    def forward() -> None:
+    def forward(batch: list[np.ndarray]) -> None:
         with torch.no_grad():
             model(torch.from_numpy(np.stack(batch)))
-        batch.clear()
 
+    done = False
     try:
         for x in inputs:
             if shape is None:
                 shape = x.shape
             elif x.shape != shape:
                 raise ValueError(f"frame {used} is {x.shape[1:]}, the first was {shape[1:]}")
-            batch.append(x)
+            pending.append(x)
             used += 1
-            if len(batch) == batch_size:
-                forward()
-        if batch:
-            forward()
+            if len(pending) == 2 * batch_size:  # keep one batch back for a short remainder
+                forward(pending[:batch_size])
+                del pending[:batch_size]
+        if used == 0:
+            raise ValueError("no frames to adapt on")
+        forward(pending)
+        done = True
     finally:
         model.eval()
-        for layer, momentum in zip(layers, saved, strict=True):
+        for layer, (momentum, mean, var, count) in zip(layers, saved, strict=True):
             layer.momentum = momentum
-    if used == 0:
-        raise ValueError("no frames to adapt on")
+            if not done:  # leave the network as it was
+                layer.running_mean.copy_(mean)
+                layer.running_var.copy_(var)
+                layer.num_batches_tracked.copy_(count)
     return used
 
 
