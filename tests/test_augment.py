@@ -112,6 +112,23 @@ def test_fit_temperature_recovers_the_generating_temperature() -> None:
     assert calibrated["ece"] < 0.02
     assert calibration_report(z, labels, 1.0)["ece"] > calibrated["ece"]
     assert calibrated["entropy_wrong"] > calibrated["entropy_correct"]
+    assert 0.5 < calibrated["error_auroc"] < 1.0  # calibrated: wrong pixels are less certain
+
+
+def test_error_auroc_counts_wrong_pixels_above_right_ones() -> None:
+    # Four pixels of class 0: two right with peaked logits, two wrong, one of them flat (high
+    # entropy) and one confidently wrong (low entropy): of the 2 x 2 (wrong, right) pairs, the
+    # flat one beats both right ones and the confident one neither -> AUROC 2 / 4.
+    logits = np.zeros((4, 9))
+    logits[0, 0] = logits[1, 0] = 6.0  # right, confident
+    logits[2, 1] = 0.1  # wrong, nearly flat
+    logits[3, 1] = 9.0  # wrong, more confident still
+    report = calibration_report(logits, np.zeros(4, np.int64))
+    assert report["accuracy"] == 0.5
+    assert report["error_auroc"] == pytest.approx(0.5)
+    logits[3, 1] = 0.0  # now flat as well
+    logits[3, 2] = 0.1
+    assert calibration_report(logits, np.zeros(4, np.int64))["error_auroc"] == pytest.approx(1.0)
 
 
 def test_ece_and_apply_temperature_match_direct_computations() -> None:

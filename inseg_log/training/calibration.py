@@ -60,7 +60,9 @@ def expected_calibration_error(
 
 
 def calibration_report(logits: np.ndarray, labels: np.ndarray, temperature: float = 1.0) -> dict:
-    """ECE, NLL, accuracy and the mean entropy (nats) of correct and of wrong pixels.
+    """ECE, NLL, accuracy, the mean entropy (nats) of correct and of wrong pixels, and
+    ``error_auroc``: the entropy's AUROC as a detector of wrong pixels (the probability that a
+    wrongly classified pixel has a higher entropy than a correct one; 0.5 = no signal).
 
     Args:
         logits: (N, C) class scores; labels: (N,) true indices; temperature: T of the softmax.
@@ -79,6 +81,7 @@ def calibration_report(logits: np.ndarray, labels: np.ndarray, temperature: floa
         "nll": float(-lp[np.arange(y.size), y].mean()),
         "entropy_correct": float(entropy[correct].mean()) if correct.any() else float("nan"),
         "entropy_wrong": float(entropy[~correct].mean()) if (~correct).any() else float("nan"),
+        "error_auroc": entropy_auroc(entropy, ~correct),
     }
 
 

@@ -12,7 +12,8 @@ positive, as in ``inseg_log.replayer.evaluate``). The per-frame and pooled means
 trained classes **present in the ground truth** (of that frame / of all frames pooled).
 
 Calibration (labelled pixels of trained classes only): expected calibration error, NLL, and the
-mean entropy of correctly and wrongly classified pixels, at T = 1 and at the checkpoint's
+mean entropy of correctly and wrongly classified pixels and the entropy's AUROC for the wrong
+ones (is the entropy high where the network is wrong?), at T = 1 and at the checkpoint's
 ``temperature`` (``inseg_log.training.calibration``). Novelty (pixels of novel classes against
 those of trained classes): the mean entropy of each and the entropy's AUROC for novel pixels
 (``calibration.novelty_report``), as shipped.
@@ -178,7 +179,8 @@ def format_report(result: dict) -> str:
         lines.append(
             f"calibration {key}: pixel acc {100 * cal['accuracy']:.1f}%, ECE "
             f"{100 * cal['ece']:.1f}%, NLL {cal['nll']:.3f}, entropy correct "
-            f"{cal['entropy_correct']:.3f} / wrong {cal['entropy_wrong']:.3f} nats"
+            f"{cal['entropy_correct']:.3f} / wrong {cal['entropy_wrong']:.3f} nats, wrong-pixel "
+            f"AUROC {cal['error_auroc']:.3f}"
         )
     nov = result.get("novelty")
     if nov is not None:
