@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from inseg_log.algorithms.mcl import ClusterTracker, MclConfig, cluster_image, cluster_segments
+from inseg_log.algorithms.mcl import ClusterTracker, MclConfig, cluster_image_u16, cluster_segments
 from inseg_log.arrays import unpack_array, unpack_image
 from inseg_log.eval_seeds import EVAL_SEEDS
 from inseg_log.replayer.evaluate import (
@@ -50,7 +50,7 @@ class FrameData:
     geo: np.ndarray
     entropy: np.ndarray
     shape: np.ndarray | None
-    rendered: np.ndarray
+    rendered: np.ndarray  # (H, W) uint16 segment labels
     gt: np.ndarray
 
 
@@ -76,7 +76,7 @@ def load(path: Path, every: int) -> tuple[list[FrameData], dict]:
                     geo=unpack_array(table.geo),
                     entropy=unpack_array(table.entropy),
                     shape=shape if shape is not None and shape.size else None,
-                    rendered=unpack_image(group[SEGMAP_RENDERED].message).astype(np.int64),
+                    rendered=unpack_image(group[SEGMAP_RENDERED].message),
                     gt=unpack_image(group[GT_CLASS].message),
                 )
             )
@@ -93,7 +93,7 @@ def score(sequences: list[list[FrameData]], config: MclConfig) -> dict[str, floa
         for f in frames:
             result = cluster_segments(f.cnn, f.geo, f.entropy, config, f.shape)
             ids = tracker.update(f.labels, result.assignment)
-            acc.add(cluster_image(f.rendered, f.labels, ids), f.gt)
+            acc.add(cluster_image_u16(f.rendered, f.labels, ids), f.gt)
             clusters.append(result.n_clusters)
         for scores, fn, name in ((majority, majority_mapping, "majority"),
                                  (hungarian, hungarian_mapping, "hungarian")):  # fmt: skip
