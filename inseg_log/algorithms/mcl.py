@@ -72,16 +72,19 @@ class MclConfig(BaseModel):
         default=0.31,
         gt=0,
         allow_inf_nan=False,
-        description="sigma_CNN: the CNN term of d is divided by it (1 = the paper). 0.31 is the "
-        "median ||f_CNN_i - f_CNN_j|| over all segment pairs of training rooms (seeds 20-23), "
-        "a label-free statistic, so one eta suits every mode.",
+        description="sigma_CNN: the CNN term of d is divided by it (1 = the paper). 0.31 was "
+        "the median ||f_CNN_i - f_CNN_j|| over all segment pairs of training rooms (seeds "
+        "20-23) with the RGB network; with today's default network that median is 0.91, but "
+        "0.31 stays the best of 0.31-0.9 at any eta of 1.5-3 on training rooms 20-25 "
+        "(docs/results.md, session 9), so the CNN term weighs about three times the GOOD one.",
     )
     geo_scale: float = Field(
         default=0.37,
         gt=0,
         allow_inf_nan=False,
         description="sigma_GEO: the GOOD term of d is divided by it (1 = the paper). 0.37 is the "
-        "median ||f_GEO_i - f_GEO_j|| over all segment pairs of training rooms (seeds 20-23).",
+        "median ||f_GEO_i - f_GEO_j|| over all segment pairs of training rooms (seeds 20-25; "
+        "0.33 over seeds 20-23 alone).",
     )
     shape_weight: float = Field(
         default=1.0,
