@@ -50,7 +50,6 @@ from inseg_log.replayer.map_points import (
     RENDERED,
     SEGMENT_LABELS,
     SLAM_POSE,
-    SLAM_SURFACE,
     LabelledPointMap,
     PointMapConfig,
     class_color_table,
@@ -285,7 +284,6 @@ PANELS: tuple[tuple[str, str, str, bool], ...] = (
 #: Channels of the time series; a note names those a recording lacks.
 SERIES_TOPICS: tuple[tuple[str, str], ...] = (
     (SLAM_POSE, "camera trajectory and map"),
-    (SLAM_SURFACE, "map points (depth back-projection used instead)"),
     (SEGMENT_LABELS, "segment and map-element counts"),
     ("/features/segments", "feature memory"),
     ("/cluster/assignments", "cluster count and cluster colouring of the map"),

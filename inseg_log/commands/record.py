@@ -17,7 +17,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "source",
         help="synthetic[:seed=N,frames=F] | tum:PATH | icl:PATH | "
-        "7scenes:PATH | mcap:PATH | bag:PATH | realsense",
+        "7scenes:PATH | mcap:PATH | bag:PATH | realsense | nyuv2:FILE.mat[,split=test] | "
+        "sunrgbd:PATH | scannet:PATH (docs/datasets.md)",
     )
     parser.add_argument("-o", "--output", type=Path, required=True, help="output .mcap")
     parser.add_argument("--frames", type=int, help="record only the first N frames")
