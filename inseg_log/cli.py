@@ -10,7 +10,10 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from pydantic import ValidationError
+
 from inseg_log.errors import InsegError
+from inseg_log.sources.errors import SourceError
 
 COMMANDS = (
     "demo",
@@ -142,6 +145,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InsegError as exc:
         print(f"inseg-log {args.command}: error: {_one_line(exc)}", file=sys.stderr)
         return exc.exit_code
+    except SourceError as exc:  # a source that cannot be read: bad input, not a bug
+        print(f"inseg-log {args.command}: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+    except ValidationError as exc:  # a config model built from options: bad input
+        from inseg_log.config import format_validation_error
+
+        print(f"inseg-log {args.command}: error: {format_validation_error(exc)}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"inseg-log {args.command}: interrupted", file=sys.stderr)
         return 130
@@ -168,7 +179,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 #: Options that name files a command writes, and files (or source specs) it reads.
 OUTPUT_OPTIONS = ("output", "ply", "save", "json", "markdown", "plot", "memory_plot", "rerun")
-INPUT_OPTIONS = ("recording", "file", "input", "a", "b", "depth_only", "config", "source")
+INPUT_OPTIONS = (
+    "recording", "file", "input", "a", "b", "depth_only", "config", "source", "sources",
+    "init", "data", "data_specs", "val_specs",
+)  # fmt: skip
+#: Input options whose values are source specs (kind:PATH[,options]), not plain paths.
+SPEC_OPTIONS = ("source", "sources", "data", "data_specs", "val_specs")
 
 
 def refuse_output_over_input(args: argparse.Namespace) -> None:
@@ -182,15 +198,16 @@ def refuse_output_over_input(args: argparse.Namespace) -> None:
     inputs: list[Path] = []
     for name in INPUT_OPTIONS:
         value = getattr(args, name, None)
-        if isinstance(value, str) and name == "source":  # a source spec: kind:PATH[,options]
-            from inseg_log.sources.spec import parse_spec
+        for item in value if isinstance(value, list | tuple) else [value]:
+            if isinstance(item, str) and name in SPEC_OPTIONS:  # kind:PATH[,options]
+                from inseg_log.sources.spec import parse_spec
 
-            try:
-                value = parse_spec(value)[1]
-            except InsegError:
-                value = None
-        if isinstance(value, str | Path) and str(value):
-            inputs.append(Path(value))
+                try:
+                    item = parse_spec(item)[1]
+                except InsegError:
+                    item = None
+            if isinstance(item, str | Path) and str(item):
+                inputs.append(Path(item))
     for name in OUTPUT_OPTIONS:
         value = getattr(args, name, None)
         if not isinstance(value, str | Path) or str(value) in ("", "spawn", "serve", "-"):

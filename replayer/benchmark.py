@@ -1059,9 +1059,11 @@ def run_eval_benchmark(
     """Record every seed with the full method and the depth-only variant and replay the
     clustering in the ablation modes, into ``out_dir``; with ``reuse``, finished recordings of
     the right length already there are kept."""
+    from inseg_log.config import build_config
     from inseg_log.replayer.evaluate import DEPTH_ONLY_OVERRIDES, ablation_replays
 
     say = progress or (lambda _text: None)
+    build_config(path=config_path, overrides=list(overrides))  # a bad setting fails before any run
     out_dir.mkdir(parents=True, exist_ok=True)
     runs = []
     for seed in seeds:

@@ -327,6 +327,12 @@ def load_checkpoint(path: Path) -> tuple[UNet, dict[str, Any]]:
     state = {
         k: v.float() if v.is_floating_point() else v for k, v in checkpoint["model_state"].items()
     }
+    broken = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    if broken:  # a diverged training run: every output would be NaN
+        raise ValueError(
+            f"{path} holds non-finite weights ({len(broken)} tensors, e.g. {broken[0]}): "
+            "a diverged training run"
+        )
     model.load_state_dict(state)
     return model.eval(), checkpoint
 

@@ -147,9 +147,14 @@ def job_from_args(args: argparse.Namespace) -> JobSpec:
 
 
 def run(args: argparse.Namespace) -> int:
+    from inseg_log.errors import ConfigError
     from inseg_log.replayer import batch
     from inseg_log.replayer.batch_storage import expand_inputs
 
+    counts = {"--workers": args.workers, "--threads-per-task": args.threads_per_task}
+    for option, value in counts.items():
+        if value is not None and value < 1:
+            raise ConfigError(f"{option} must be >= 1, got {value}")
     job = job_from_args(args)
     items = [item for group in args.inputs for item in group]
     inputs = expand_inputs(items, globs=job.kind not in batch.SOURCE_JOBS)

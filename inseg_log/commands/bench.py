@@ -82,6 +82,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--frames must be >= 1, got {args.frames}")
     if args.warmup < 0:
         raise ConfigError(f"--warmup must be >= 0, got {args.warmup}")
+    for option, path in (("--plot", args.plot), ("--memory-plot", args.memory_plot)):
+        if path is not None and path.suffix.lower() != ".png":  # found before the run, not after
+            raise ConfigError(f"{option} {path}: the plot is a PNG; give a .png file name")
     config = config_from_args(args)
     from inseg_log.stages.table import STAGE_TABLE
 

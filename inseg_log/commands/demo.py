@@ -18,9 +18,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--output",
         type=Path,
         default=DEFAULT_OUTPUT,
-        help=f"output recording (default {DEFAULT_OUTPUT}; a previous demo "
-        "recording there is replaced)",
+        help=f"output recording (default {DEFAULT_OUTPUT}, replaced by each demo; any other "
+        "existing file needs --force)",
     )
+    parser.add_argument("--force", action="store_true", help="overwrite an existing --output")
     parser.add_argument("--frames", type=int, default=90, help="frames to record (default 90)")
     parser.add_argument("--room-seed", type=int, default=0, help="synthetic room seed")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -37,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     from inseg_log.warmup import start_warmup
 
     start_warmup(say=lambda text: print(f"inseg-log demo: {text}", file=sys.stderr))
-    force = args.output == DEFAULT_OUTPUT
+    force = args.force or args.output == DEFAULT_OUTPUT
     check_output(args.output, force)
     source = open_source(
         f"synthetic:seed={args.room_seed}",

@@ -20,7 +20,6 @@ from typing import Any
 
 import numpy as np
 
-from inseg_log.commands.common import add_config_options
 from inseg_log.errors import ConfigError, RecordingError
 
 
@@ -33,7 +32,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="start from this version's cluster defaults instead of the recording's config",
     )
-    add_config_options(parser)
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="cluster.PARAM=VALUE",
+        help="override one cluster setting (repeatable)",
+    )
 
 
 def inspect_frame(
@@ -82,7 +88,8 @@ def inspect_frame(
             apply_overrides(dict(base.get("cluster", {})), cluster_overrides)
         )
     except ValidationError as exc:
-        raise ConfigError(format_validation_error(exc, "cluster.")) from None
+        line = format_validation_error(exc)
+        raise ConfigError(line.replace("config: ", "config: cluster.", 1)) from None
     if SEGMENT_FEATURES not in group:
         raise RecordingError(f"{path}: frame {frame} has no {SEGMENT_FEATURES}")
     table = group[SEGMENT_FEATURES].message
@@ -173,8 +180,6 @@ def format_report(report: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.config is not None or args.preset or args.seed is not None:
-        raise ConfigError("inspect-graph takes --set cluster.KEY=VALUE only")
     report = inspect_frame(args.file, args.frame, list(args.overrides), args.defaults)
     print(json.dumps(report, indent=1) if args.json else format_report(report))
     return 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 from pathlib import Path
@@ -54,6 +55,8 @@ def run(args: argparse.Namespace) -> int:
     start_warmup(say=lambda text: print(f"inseg-log record: {text}", file=sys.stderr))
     if args.frames is not None and args.frames < 1:
         raise ConfigError(f"--frames must be >= 1, got {args.frames}")
+    if not (math.isfinite(args.speed) and args.speed > 0):
+        raise ConfigError(f"--speed must be a positive number, got {args.speed}")
     _, source_path, _ = parse_spec(args.source)
     check_output(args.output, args.force, inputs=[source_path] if source_path else [])
     source = open_source(

@@ -132,9 +132,14 @@ def run(args: argparse.Namespace) -> int:
     config = viewer_config_from(args)
     tmp = None
     if args.save is not None:
+        from inseg_log.errors import OutputError
         from inseg_log.recorder.writer import check_output, temporary_path
 
         check_output(args.save, args.force, inputs=[args.recording])
+        try:  # as every other output: a missing folder is made
+            args.save.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(f"cannot write {args.save}: {exc.strerror or exc}") from None
         tmp = temporary_path(args.save)  # renamed to --save once complete
         sink = Sink(save=tmp)
     elif args.serve:

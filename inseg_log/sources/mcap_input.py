@@ -345,7 +345,10 @@ class _McapSource(IndexedFileSource):
             with _mcap_errors(self.path):
                 stream: IO[bytes]
                 with open(self.path, "rb") as stream:
-                    yield make_reader(stream, decoder_factories=[self._decoders])
+                    # every chunk read is CRC-checked: a damaged chunk is an error, not data
+                    yield make_reader(
+                        stream, decoder_factories=[self._decoders], validate_crcs=True
+                    )
 
         return opened()
 
@@ -414,7 +417,9 @@ class _McapSource(IndexedFileSource):
 
         def auto_pose() -> str | None:
             cands = [t for t in self.topics if t.schema in self.transform_schemas]
-            cands = [t for t in cands if t.topic != "/tf_static"]
+            # an inseg-log recording's /slam/pose is its own estimate, never ground truth
+            # (pose=/slam/pose still picks it on purpose)
+            cands = [t for t in cands if t.topic not in ("/tf_static", "/slam/pose")]
             hints = (("/gt/pose", 4), ("pose", 2), ("/tf", 1))
             best = _best(cands, lambda t: max([s for h, s in hints if h in t.topic] or [0]))
             return best.topic if best else None

@@ -50,7 +50,7 @@ _SUPPORT = np.array([TRAINED_CLASSES.index(c) for c in ("floor", "table", "furni
 class DomainRandomConfig(BaseModel):
     """Probabilities and ranges of the randomisations (defaults: the shipped recipe)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     scale: tuple[float, float] = Field((0.6, 1.25), description="Zoom factor range before crop.")
     hflip: bool = True

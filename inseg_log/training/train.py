@@ -43,7 +43,7 @@ from inseg_log.training.resume import load_resume, resume_path, save_resume
 class TrainConfig(BaseModel):
     """What to train on and how."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     train_dirs: tuple[Path, ...] = Field(description="Roots of labelled sequences (recursive).")
     val_dirs: tuple[Path, ...] = Field(
