@@ -79,3 +79,22 @@ def schema_difference(full_name: str, schema_data: bytes) -> str | None:
     if changed:
         parts.append(f"field(s) {', '.join(changed)} changed number or type")
     return "; ".join(parts)
+
+
+@cache
+def recorded_types() -> dict[str, str]:
+    """Topic -> full message type name of every channel this version's recordings hold, from
+    the source channels and the stage table (outputs, timing, snapshots, frame status)."""
+    from inseg_log.camera import SOURCE_CHANNELS
+    from inseg_log.pipeline import PIPELINE_FRAME, snapshot_topic, timing_topic
+    from inseg_log.schemas.inseg.v1.pipeline_pb2 import FrameStatus, StageTiming, StateSnapshot
+    from inseg_log.stages.table import STAGE_TABLE
+
+    types = {c.topic: c.schema_name for c in SOURCE_CHANNELS}
+    types[PIPELINE_FRAME] = FrameStatus.DESCRIPTOR.full_name
+    for stage in STAGE_TABLE:
+        types |= {c.topic: c.schema_name for c in stage.outputs if hasattr(c.schema, "DESCRIPTOR")}
+        types[timing_topic(stage.name)] = StageTiming.DESCRIPTOR.full_name
+        if stage.stateful:
+            types[snapshot_topic(stage.name)] = StateSnapshot.DESCRIPTOR.full_name
+    return types

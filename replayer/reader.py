@@ -32,7 +32,7 @@ from inseg_log.manifest import (
     SUMMARY_METADATA,
     RunManifest,
 )
-from inseg_log.registry import known_classes, schema_difference
+from inseg_log.registry import known_classes, recorded_types, schema_difference
 
 _READ_ERRORS: tuple[type[BaseException], ...] = (
     McapError,
@@ -93,6 +93,7 @@ class Recording:
                 message_count=counts.get(cid, 0),
                 channel_id=cid,
             )
+        self._check_channel_types()
         self.metadata: dict[str, dict[str, str]] = {}
         for record in reader.iter_metadata():
             self.metadata[record.name] = dict(record.metadata)
@@ -206,6 +207,18 @@ class Recording:
         if "/pipeline/frame" not in self.channels:
             return self.frames
         return [m.frame for m in self.messages(["/pipeline/frame"]) if m.message.processed]
+
+    def _check_channel_types(self) -> None:
+        """SchemaMismatchError when a channel this version records holds another message type
+        (every reader would otherwise meet missing fields deep inside a command)."""
+        expected = recorded_types()
+        for topic, info in self.channels.items():
+            want = expected.get(topic)
+            if want is not None and info.message_count and info.schema_name != want:
+                raise SchemaMismatchError(
+                    f"{self.path}: channel {topic} holds {info.schema_name or 'schemaless'} "
+                    f"messages, expected {want} (a file rewritten by another tool?)"
+                )
 
     # -- messages --------------------------------------------------------------------------
     def check_schemas(self, topics: Iterable[str]) -> None:

@@ -128,16 +128,26 @@ def test_an_estimate_is_never_taken_for_ground_truth(demo_recording: Path, tmp_p
 
 
 def _drop_topic(path: Path, topic: str) -> None:
-    """Rewrite ``path`` without ``topic`` (plain mcap writer: schemas, channels, metadata kept)."""
+    """Rewrite ``path`` without ``topic``."""
+    _rewrite(path, path, drop=topic)
+
+
+def _rewrite(path: Path, out: Path, drop: str = "", swap: dict[str, str] | None = None) -> None:
+    """Copy ``path`` to ``out`` with a plain mcap writer (schemas, channels, metadata kept),
+    without the topic ``drop`` and with the topics of ``swap`` registered under another of the
+    file's schemas (by name), as a careless tool would."""
     from mcap.reader import make_reader
     from mcap.writer import Writer
 
+    swap = swap or {}
     with path.open("rb") as stream:
         reader = make_reader(stream)
         header = reader.get_header()
+        by_name = {s.name: s for s in reader.get_summary().schemas.values()}
         metadata = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
-        records = [(s, c, m) for s, c, m in reader.iter_messages() if c.topic != topic]
-    with path.open("wb") as stream:
+        records = [(by_name[swap[c.topic]] if c.topic in swap else s, c, m)
+                   for s, c, m in reader.iter_messages() if c.topic != drop]  # fmt: skip
+    with out.open("wb") as stream:
         writer = Writer(stream)
         writer.start(profile=header.profile, library=header.library)
         for name, values in metadata:
@@ -203,3 +213,36 @@ def test_demo_force_overwrites_another_output(tmp_path: Path, unet_checkpoint: s
     result = run_cli(*args, "--force")
     assert result.returncode == 0, result.stderr
     assert out.read_bytes()[:8] == b"\x89MCAP0\r\n"
+
+
+def test_a_channel_holding_another_message_type_is_one_line_for_every_reader(
+    demo_recording: Path, tmp_path: Path
+):
+    """/features/segments rewritten to carry RawImage messages (another tool's rewrite): every
+    command that reads recordings names the channel instead of failing on a missing field."""
+    swapped = tmp_path / "swapped.mcap"
+    _rewrite(demo_recording, swapped, swap={"/features/segments": "foxglove.RawImage"})
+    before = _sha(swapped)
+    for args in (
+        ("eval", str(swapped)),
+        ("replay", str(swapped), "--from", "cluster", "-o", str(tmp_path / "r.mcap")),
+        ("export", str(swapped), "--ply", str(tmp_path / "x.ply")),
+        ("view", str(swapped), "--save", str(tmp_path / "x.rrd")),
+        ("diff", str(swapped), str(demo_recording)),
+        ("inspect-graph", str(swapped)),
+    ):
+        _one_line(run_cli(*args), 2, "/features/segments", "foxglove.RawImage",
+                  "inseg.v1.SegmentFeatures")  # fmt: skip
+    assert _sha(swapped) == before
+    assert not any(p.name != "swapped.mcap" for p in tmp_path.iterdir())
+
+
+def test_train_on_a_folder_without_labels_says_so(tmp_path: Path):
+    import cv2
+    import numpy as np
+
+    data = tmp_path / "frames"
+    data.mkdir()
+    cv2.imwrite(str(data / "frame-000000.color.png"), np.zeros((48, 64, 3), np.uint8))
+    result = run_cli("train", "--data", str(data), "--epochs", "1", "-o", str(tmp_path / "t.pt"))
+    _one_line(result, 2, "no labelled frames", str(data))

@@ -357,6 +357,9 @@ def train(
     if config.device == "cuda" and not torch.cuda.is_available():
         raise ValueError("TrainConfig.device is 'cuda' but CUDA is not available")
     frames = [f for root in config.train_dirs for f in find_labelled_frames(root)]
+    if not frames:
+        roots = ", ".join(str(r) for r in config.train_dirs)
+        raise ValueError(f"no labelled frames (frame-*.class.png with a colour image) in {roots}")
     if config.val_dirs:
         train_frames = frames
         val_frames = [f for root in config.val_dirs for f in find_labelled_frames(root)]
