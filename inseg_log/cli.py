@@ -146,9 +146,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"inseg-log {args.command}: error: {_one_line(exc)}", file=sys.stderr)
         return exc.exit_code
     except SourceError as exc:  # a source that cannot be read: bad input, not a bug
+        _traceback_if_asked()
         print(f"inseg-log {args.command}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except ValidationError as exc:  # a config model built from options: bad input
+        _traceback_if_asked()
         from inseg_log.config import format_validation_error
 
         print(f"inseg-log {args.command}: error: {format_validation_error(exc)}", file=sys.stderr)
@@ -219,6 +221,14 @@ def refuse_output_over_input(args: argparse.Namespace) -> None:
                     f"{option} {value} is the input {source}: the output must not be the input "
                     "(inputs are never overwritten, not even with --force)"
                 )
+
+
+def _traceback_if_asked() -> None:
+    """Re-raise the exception being handled when INSEG_LOG_TRACEBACK is set (bug reports)."""
+    import os
+
+    if os.environ.get("INSEG_LOG_TRACEBACK"):
+        raise  # the exception being handled: called from except blocks only
 
 
 def _one_line(exc: BaseException) -> str:

@@ -81,20 +81,58 @@ def schema_difference(full_name: str, schema_data: bytes) -> str | None:
     return "; ".join(parts)
 
 
-@cache
-def recorded_types() -> dict[str, str]:
-    """Topic -> full message type name of every channel this version's recordings hold, from
-    the source channels and the stage table (outputs, timing, snapshots, frame status)."""
+#: Topic -> full message type name of every channel this version's recordings hold. Kept as a
+#: table (reading it must not import the stages, i.e. torch); tests/test_registry_types.py checks
+#: it against the stage table, so a new or changed channel fails there until it is listed here.
+RECORDED_TYPES: dict[str, str] = {
+    "/camera/calibration": "foxglove.CameraCalibration",
+    "/camera/color": "foxglove.RawImage",
+    "/camera/depth": "foxglove.RawImage",
+    "/cluster/assignments": "inseg.v1.ClusterAssignments",
+    "/cluster/image": "foxglove.RawImage",
+    "/entropy/image": "foxglove.RawImage",
+    "/features/segments": "inseg.v1.SegmentFeatures",
+    "/good/descriptors": "inseg.v1.GeometricDescriptors",
+    "/gt/class": "foxglove.RawImage",
+    "/gt/instance": "foxglove.RawImage",
+    "/gt/pose": "foxglove.FrameTransform",
+    "/merge/mapping": "inseg.v1.SegmentMerge",
+    "/merge/segments": "foxglove.RawImage",
+    "/pipeline/frame": "inseg.v1.FrameStatus",
+    "/pool/segments": "inseg.v1.SegmentPool",
+    "/segmap/labels": "inseg.v1.SegmentLabels",
+    "/segmap/rendered": "foxglove.RawImage",
+    "/slam/pose": "foxglove.FrameTransform",
+    "/slam/status": "inseg.v1.SlamStatus",
+    "/slic/labels": "foxglove.RawImage",
+    "/slic/superpixels": "inseg.v1.Superpixels",
+    "/surface/vertex_normal": "inseg.v1.SurfaceMaps",
+    "/unet/features": "inseg.v1.NetworkOutputs",
+    "/unet/prediction": "foxglove.RawImage",
+}
+#: Per-stage channels: /timing/STAGE (every stage) and /snapshot/STAGE (stateful stages).
+TIMING_TYPE = "inseg.v1.StageTiming"
+SNAPSHOT_TYPE = "inseg.v1.StateSnapshot"
+
+
+def recorded_type(topic: str) -> str | None:
+    """The message type this version records on ``topic`` (None: not one of its channels)."""
+    if topic.startswith("/timing/"):
+        return TIMING_TYPE
+    if topic.startswith("/snapshot/"):
+        return SNAPSHOT_TYPE
+    return RECORDED_TYPES.get(topic)
+
+
+def stage_table_types() -> dict[str, str]:
+    """The same map derived from the source channels and the stage table (imports the stages)."""
     from inseg_log.camera import SOURCE_CHANNELS
-    from inseg_log.pipeline import PIPELINE_FRAME, snapshot_topic, timing_topic
-    from inseg_log.schemas.inseg.v1.pipeline_pb2 import FrameStatus, StageTiming, StateSnapshot
+    from inseg_log.pipeline import PIPELINE_FRAME
+    from inseg_log.schemas.inseg.v1.pipeline_pb2 import FrameStatus
     from inseg_log.stages.table import STAGE_TABLE
 
     types = {c.topic: c.schema_name for c in SOURCE_CHANNELS}
     types[PIPELINE_FRAME] = FrameStatus.DESCRIPTOR.full_name
     for stage in STAGE_TABLE:
         types |= {c.topic: c.schema_name for c in stage.outputs if hasattr(c.schema, "DESCRIPTOR")}
-        types[timing_topic(stage.name)] = StageTiming.DESCRIPTOR.full_name
-        if stage.stateful:
-            types[snapshot_topic(stage.name)] = StateSnapshot.DESCRIPTOR.full_name
     return types

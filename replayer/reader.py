@@ -32,7 +32,7 @@ from inseg_log.manifest import (
     SUMMARY_METADATA,
     RunManifest,
 )
-from inseg_log.registry import known_classes, recorded_types, schema_difference
+from inseg_log.registry import known_classes, recorded_type, schema_difference
 
 _READ_ERRORS: tuple[type[BaseException], ...] = (
     McapError,
@@ -93,10 +93,11 @@ class Recording:
                 message_count=counts.get(cid, 0),
                 channel_id=cid,
             )
-        self._check_channel_types()
         self.metadata: dict[str, dict[str, str]] = {}
         for record in reader.iter_metadata():
             self.metadata[record.name] = dict(record.metadata)
+        if MANIFEST_METADATA in self.metadata:  # files of other tools may use these topics too
+            self._check_channel_types()
         self._dynamic = DecoderFactory()
         self._frame_index: list[tuple[int, int]] | None = None
 
@@ -209,11 +210,11 @@ class Recording:
         return [m.frame for m in self.messages(["/pipeline/frame"]) if m.message.processed]
 
     def _check_channel_types(self) -> None:
-        """SchemaMismatchError when a channel this version records holds another message type
-        (every reader would otherwise meet missing fields deep inside a command)."""
-        expected = recorded_types()
+        """SchemaMismatchError when a channel of an inseg-log recording holds another message
+        type than this version records there (every reader would otherwise meet missing fields
+        deep inside a command)."""
         for topic, info in self.channels.items():
-            want = expected.get(topic)
+            want = recorded_type(topic)
             if want is not None and info.message_count and info.schema_name != want:
                 raise SchemaMismatchError(
                     f"{self.path}: channel {topic} holds {info.schema_name or 'schemaless'} "

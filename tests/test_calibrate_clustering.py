@@ -42,7 +42,12 @@ def test_recorded_setting_scores_as_eval(training_room: Path, tmp_path: Path) ->
                    "--json", str(calibrated))  # fmt: skip
     assert result.returncode == 0, result.stderr
     rows = {row["setting"]["eta"]: row for row in json.loads(calibrated.read_text())["rows"]}
-    recorded = rows[1.5]  # the default eta, as recorded
+    from inseg_log.replayer.reader import Recording
+
+    with Recording.open(training_room) as rec:
+        recorded_eta = rec.manifest.config["cluster"]["eta"]
+    assert recorded_eta == 1.5, "the grid below holds the recorded eta and a sharper one"
+    recorded = rows[recorded_eta]
     assert recorded["mean"] == pytest.approx(systems["ours"]["mean_iou"], abs=1e-9)
     assert recorded["hungarian"] == pytest.approx(systems["ours_hungarian"]["mean_iou"], abs=1e-9)
     # a sharper kernel (eta 6) splits the graph into more clusters on this room

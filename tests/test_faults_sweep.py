@@ -50,7 +50,7 @@ def damaged(tmp_path_factory: pytest.TempPathFactory, demo_recording: Path) -> P
 def test_a_damaged_chunk_of_an_mcap_source_is_an_error_not_data(damaged: Path, tmp_path: Path):
     out = tmp_path / "x.mcap"
     result = run_cli("record", f"mcap:{damaged}", "-o", str(out), "--no-progress")
-    _one_line(result, 2, "crc", str(damaged.name))
+    _one_line(result, 2, "not a readable MCAP file", str(damaged.name))  # CRC or zstd damage
     result = run_cli("bench", f"mcap:{damaged}", "--frames", "2", "--warmup", "0",
                      "--no-replay", "--no-unrecorded")  # fmt: skip
     _one_line(result, 2, str(damaged.name))  # a SourceError in bench: not an internal error
@@ -132,10 +132,16 @@ def _drop_topic(path: Path, topic: str) -> None:
     _rewrite(path, path, drop=topic)
 
 
-def _rewrite(path: Path, out: Path, drop: str = "", swap: dict[str, str] | None = None) -> None:
-    """Copy ``path`` to ``out`` with a plain mcap writer (schemas, channels, metadata kept),
-    without the topic ``drop`` and with the topics of ``swap`` registered under another of the
-    file's schemas (by name), as a careless tool would."""
+def _rewrite(
+    path: Path,
+    out: Path,
+    drop: str = "",
+    swap: dict[str, str] | None = None,
+    metadata: bool = True,
+) -> None:
+    """Copy ``path`` to ``out`` with a plain mcap writer (schemas, channels and, unless told
+    otherwise, metadata kept), without the topic ``drop`` and with the topics of ``swap``
+    registered under another of the file's schemas (by name), as a careless tool would."""
     from mcap.reader import make_reader
     from mcap.writer import Writer
 
@@ -144,13 +150,13 @@ def _rewrite(path: Path, out: Path, drop: str = "", swap: dict[str, str] | None 
         reader = make_reader(stream)
         header = reader.get_header()
         by_name = {s.name: s for s in reader.get_summary().schemas.values()}
-        metadata = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
+        kept = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()] if metadata else []
         records = [(by_name[swap[c.topic]] if c.topic in swap else s, c, m)
                    for s, c, m in reader.iter_messages() if c.topic != drop]  # fmt: skip
     with out.open("wb") as stream:
         writer = Writer(stream)
         writer.start(profile=header.profile, library=header.library)
-        for name, values in metadata:
+        for name, values in kept:
             writer.add_metadata(name, values)
         schemas: dict[int, int] = {}
         channels: dict[int, int] = {}
@@ -224,6 +230,7 @@ def test_a_channel_holding_another_message_type_is_one_line_for_every_reader(
     _rewrite(demo_recording, swapped, swap={"/features/segments": "foxglove.RawImage"})
     before = _sha(swapped)
     for args in (
+        ("info", str(swapped)),
         ("eval", str(swapped)),
         ("replay", str(swapped), "--from", "cluster", "-o", str(tmp_path / "r.mcap")),
         ("export", str(swapped), "--ply", str(tmp_path / "x.ply")),
@@ -246,3 +253,18 @@ def test_train_on_a_folder_without_labels_says_so(tmp_path: Path):
     cv2.imwrite(str(data / "frame-000000.color.png"), np.zeros((48, 64, 3), np.uint8))
     result = run_cli("train", "--data", str(data), "--epochs", "1", "-o", str(tmp_path / "t.pt"))
     _one_line(result, 2, "no labelled frames", str(data))
+
+
+def test_files_of_other_tools_may_use_our_topic_names_with_their_types(
+    demo_recording: Path, tmp_path: Path
+):
+    """Without an inseg-log manifest the file is another tool's: its types are its own, and
+    `info` / `diff` read it (docs/replay.md: diff compares any two MCAP files)."""
+    foreign = tmp_path / "foreign.mcap"
+    _rewrite(demo_recording, foreign, swap={"/features/segments": "foxglove.RawImage"},
+             metadata=False)  # fmt: skip
+    result = run_cli("info", str(foreign))
+    assert result.returncode == 0, result.stderr
+    result = run_cli("diff", str(foreign), str(foreign))
+    assert result.returncode == 0, result.stderr
+

@@ -134,8 +134,10 @@ def run(args: argparse.Namespace) -> int:
     if args.save is not None:
         from inseg_log.errors import OutputError
         from inseg_log.recorder.writer import check_output, temporary_path
+        from inseg_log.replayer.reader import Recording
 
         check_output(args.save, args.force, inputs=[args.recording])
+        Recording.open(args.recording).close()  # a bad recording leaves no folder behind
         try:  # as every other output: a missing folder is made
             args.save.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:

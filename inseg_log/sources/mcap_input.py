@@ -418,7 +418,7 @@ class _McapSource(IndexedFileSource):
         def auto_pose() -> str | None:
             cands = [t for t in self.topics if t.schema in self.transform_schemas]
             # an inseg-log recording's /slam/pose is its own estimate, never ground truth
-            # (pose=/slam/pose still picks it on purpose)
+            # (pose_topic=/slam/pose still picks it on purpose)
             cands = [t for t in cands if t.topic not in ("/tf_static", "/slam/pose")]
             hints = (("/gt/pose", 4), ("pose", 2), ("/tf", 1))
             best = _best(cands, lambda t: max([s for h, s in hints if h in t.topic] or [0]))

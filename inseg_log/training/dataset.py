@@ -265,7 +265,7 @@ _ANOMALY_SHAPES = DomainRandomConfig()
 class AugmentConfig(BaseModel):
     """Photometric and flip augmentation of training frames."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     hflip: bool = Field(default=True, description="Flip horizontally with probability 1/2.")
     brightness: float = Field(default=0.25, ge=0.0, lt=1.0, description="Gain in 1 +- this.")
