@@ -268,3 +268,13 @@ def test_files_of_other_tools_may_use_our_topic_names_with_their_types(
     result = run_cli("diff", str(foreign), str(foreign))
     assert result.returncode == 0, result.stderr
 
+
+
+def test_a_diverged_training_run_writes_no_checkpoint(tmp_path: Path):
+    out = tmp_path / "t.pt"
+    result = run_cli("train", "--rooms", "1", "--frames", "2", "--epochs", "1",
+                     "--set", "steps_per_epoch=3", "--set", "batch_size=1", "--set", "width=64",
+                     "--set", "height=48", "--set", "lr=1e30", "--set", "warmup_fraction=0",
+                     "-o", str(out))  # fmt: skip
+    _one_line(result, 2, "training diverged", "no checkpoint written")
+    assert not out.exists()

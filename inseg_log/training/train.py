@@ -495,6 +495,13 @@ def train(
         torch.set_num_threads(threads_before)
         torch.use_deterministic_algorithms(deterministic_before)
     model = model.cpu().to(memory_format=torch.contiguous_format).eval()
+    broken = [k for k, v in model.state_dict().items() if v.is_floating_point()
+              and not torch.isfinite(v).all()]  # fmt: skip
+    if broken:  # load_checkpoint would refuse it: say so now and write nothing
+        raise ValueError(
+            f"training diverged: {len(broken)} tensors hold non-finite values (e.g. {broken[0]}); "
+            "no checkpoint written: lower --set lr"
+        )
     if config.output is not None:
         save_checkpoint(config.output, model, config, data, metrics)
         resume_path(config.output).unlink(missing_ok=True)
