@@ -166,10 +166,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"inseg-log {args.command}: error: {os_error_line(exc)}", file=sys.stderr)
         return 1
     except Exception as exc:  # a bug: still one line (INSEG_LOG_TRACEBACK=1 shows where)
-        import os
-
-        if os.environ.get("INSEG_LOG_TRACEBACK"):
-            raise
+        _traceback_if_asked()
         print(
             f"inseg-log {args.command}: internal error: {type(exc).__name__}: {_one_line(exc)} "
             "(set INSEG_LOG_TRACEBACK=1 for the traceback)",

@@ -130,11 +130,13 @@ def _default_model() -> type[_PipelineConfigBase]:
 PipelineConfig = _default_model()
 
 
-def format_validation_error(error: ValidationError, prefix: str = "") -> str:
+def format_validation_error(error: ValidationError, prefix: str = "", section: str = "") -> str:
     """One line naming the first invalid field and the reason (and the value, kept short: a
-    whole section is never printed)."""
+    whole section is never printed); ``section`` names the config section a model validated
+    alone stands for (e.g. "cluster": the field reads cluster.eta)."""
     first = error.errors()[0]
-    location = ".".join(str(part) for part in first["loc"]) or "config"
+    parts = ([section] if section else []) + [str(part) for part in first["loc"]]
+    location = ".".join(parts) or "config"
     reason = first["msg"].removeprefix("Value error, ")
     value = first.get("input")
     if "input" in first and first["type"] not in ("missing",) and not isinstance(value, dict):

@@ -294,6 +294,11 @@ def file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
+def non_finite_tensors(state: dict[str, torch.Tensor]) -> list[str]:
+    """Names of the floating-point tensors of a state dict that hold NaN or infinity."""
+    return [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+
+
 def load_checkpoint(path: Path) -> tuple[UNet, dict[str, Any]]:
     """Load a checkpoint written by ``inseg_log.training.train.save_checkpoint``.
 
@@ -327,7 +332,7 @@ def load_checkpoint(path: Path) -> tuple[UNet, dict[str, Any]]:
     state = {
         k: v.float() if v.is_floating_point() else v for k, v in checkpoint["model_state"].items()
     }
-    broken = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    broken = non_finite_tensors(state)
     if broken:  # a diverged training run: every output would be NaN
         raise ValueError(
             f"{path} holds non-finite weights ({len(broken)} tensors, e.g. {broken[0]}): "

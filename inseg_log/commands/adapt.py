@@ -62,15 +62,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _init_path(name: str) -> Path:
     """The checkpoint file ``--init`` names (a shipped network's name or a path)."""
-    from inseg_log.stages.unet import BUILTIN_CHECKPOINTS
+    from inseg_log.stages.unet import resolve_checkpoint
 
-    path = BUILTIN_CHECKPOINTS.get(name) or Path(name)
-    if not path.is_file():
-        raise InputError(
-            f"--init: no checkpoint at {path} (builtin, builtin-rgb, builtin-geometry or a .pt "
-            "file)"
-        )
-    return path
+    return resolve_checkpoint(
+        name, "--init", "builtin, builtin-rgb, builtin-geometry or a .pt file"
+    )
 
 
 def _frames(args: argparse.Namespace, counts: list[int]) -> Iterator[Any]:

@@ -88,8 +88,7 @@ def inspect_frame(
             apply_overrides(dict(base.get("cluster", {})), cluster_overrides)
         )
     except ValidationError as exc:
-        line = format_validation_error(exc)
-        raise ConfigError(line.replace("config: ", "config: cluster.", 1)) from None
+        raise ConfigError(format_validation_error(exc, section="cluster")) from None
     if SEGMENT_FEATURES not in group:
         raise RecordingError(f"{path}: frame {frame} has no {SEGMENT_FEATURES}")
     table = group[SEGMENT_FEATURES].message

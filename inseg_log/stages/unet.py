@@ -93,11 +93,17 @@ class NetworkOutput:
     features: np.ndarray
 
 
-def checkpoint_path(config: UNetStageConfig) -> Path:
-    path = BUILTIN_CHECKPOINTS.get(config.checkpoint) or Path(config.checkpoint)
+def resolve_checkpoint(name: str, option: str, hint: str) -> Path:
+    """The file a checkpoint name means (a shipped network's name or a path); ConfigError
+    naming ``option`` and ``hint`` when there is none."""
+    path = BUILTIN_CHECKPOINTS.get(name) or Path(name)
     if not path.is_file():
-        raise ConfigError(f"unet.checkpoint: no checkpoint at {path} (train one: inseg-log train)")
+        raise ConfigError(f"{option}: no checkpoint at {path} ({hint})")
     return path
+
+
+def checkpoint_path(config: UNetStageConfig) -> Path:
+    return resolve_checkpoint(config.checkpoint, "unet.checkpoint", "train one: inseg-log train")
 
 
 class UNetStage(Stage):

@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from tqdm import tqdm
 
-from inseg_log.algorithms.unet import CHECKPOINT_FORMAT, UNet, UNetConfig
+from inseg_log.algorithms.unet import CHECKPOINT_FORMAT, UNet, UNetConfig, non_finite_tensors
 from inseg_log.classes import CLASS_NAMES, NOVEL_CLASSES, TRAINED_CLASSES
 from inseg_log.training.dataset import (
     IGNORE_INDEX,
@@ -495,8 +495,7 @@ def train(
         torch.set_num_threads(threads_before)
         torch.use_deterministic_algorithms(deterministic_before)
     model = model.cpu().to(memory_format=torch.contiguous_format).eval()
-    broken = [k for k, v in model.state_dict().items() if v.is_floating_point()
-              and not torch.isfinite(v).all()]  # fmt: skip
+    broken = non_finite_tensors(model.state_dict())
     if broken:  # load_checkpoint would refuse it: say so now and write nothing
         raise ValueError(
             f"training diverged: {len(broken)} tensors hold non-finite values (e.g. {broken[0]}); "
