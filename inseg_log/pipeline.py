@@ -293,6 +293,12 @@ class Pipeline:
     def stage(self, name: str) -> Stage:
         return self._by_name[name]
 
+    def frame_notes(self, result: FrameResult) -> dict[str, str | None]:
+        """Stage name -> its ``frame_note`` on the frame of ``result`` (None: nothing to say)."""
+        return {
+            name: self._by_name[name].frame_note(run.outputs) for name, run in result.runs.items()
+        }
+
     # -- running ---------------------------------------------------------------------------
     def process(self, frame: FrameContext, inputs: Mapping[str, Any]) -> FrameResult:
         """Run every included stage on one frame; ``inputs`` holds the external inputs."""

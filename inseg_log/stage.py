@@ -119,6 +119,13 @@ class Stage(ABC):
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release resources (threads, devices)."""
 
+    def frame_note(self, outputs: Mapping[str, Any]) -> str | None:
+        """What a user should hear about a frame this stage processed, from its ``outputs``
+        (topic -> message), e.g. ``"tracking lost (too few valid depth pixels)"``; None (the
+        default) when there is nothing to say. The run's summary lists each distinct note once
+        with its frames (``inseg_log.frame_notes``), so keep per-frame numbers out of it."""
+        return None
+
     @classmethod
     def output(cls, topic: str) -> Channel:
         for channel in cls.outputs:

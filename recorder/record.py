@@ -29,6 +29,7 @@ from inseg_log.arrays import header
 from inseg_log.camera import SOURCE_CHANNELS, frame_messages
 from inseg_log.errors import FrameSkipped, InputError, InsegError, RecordFailedError
 from inseg_log.frame import Frame
+from inseg_log.frame_notes import FrameNotes
 from inseg_log.frame_timing import frame_timing_metadata
 from inseg_log.manifest import (
     MANIFEST_METADATA,
@@ -84,6 +85,8 @@ class RecordSummary:
     frame_ms: list[float] = field(default_factory=list)
     #: Wall ms of each processed frame from its submission to the pipeline to its end.
     latency_ms: list[float] = field(default_factory=list)
+    #: What the stages said about processed frames (``Stage.frame_note``), e.g. tracking lost.
+    notes: FrameNotes = field(default_factory=FrameNotes)
 
     @property
     def ms_per_frame(self) -> float:
@@ -282,6 +285,7 @@ class Recorder:
         self._last_done = done
         self._processed_count += 1
         self._since_restore.append((ctx, inputs))
+        self.summary.notes.collect(ctx.index, self.pipeline.frame_notes(result))
         interval = self.config.recorder.snapshot_interval
         states = None
         if job.states:
@@ -382,7 +386,8 @@ class Recorder:
         recording but keeps what it holds: the file is finished under its final name with every
         frame written so far (the frame being processed recorded as skipped, with the error as
         its reason), or, when the file itself cannot be written any more, ``<out>.partial`` is
-        left cut after its last complete chunk for ``inseg-log recover``. Then
+        left cut after its last complete chunk for ``inseg-log recover``; an error before the
+        first frame writes nothing (a file ``--force`` would have replaced stays as it was). Then
         ``RecordFailedError`` (one line naming the kept file) is raised.
         """
         # The objects alive now (modules, the network, the stage tables) stay for the whole run:
@@ -446,6 +451,7 @@ class Recorder:
             "interrupted": str(self.summary.interrupted),
         }
         meta.update(frame_timing_metadata(self.summary.frame_ms))  # per-frame median, warm-up
+        meta.update(self.summary.notes.to_metadata())
         if failed:
             meta["failed"] = failed
         self.writer.add_metadata(SUMMARY_METADATA, meta)
@@ -467,6 +473,16 @@ class Recorder:
         with suppress(Exception):  # a second error while cleaning up must not hide the first
             self.pipeline.close()
         kept = self.summary.frames
+        if kept == 0:  # nothing of this run to keep: leave no empty file (nor replace one)
+            with self._lock:
+                self._closed = True
+                self.writer.abort()
+            existing = self.writer.path.exists()
+            raise RecordFailedError(
+                f"{reason}; recording stopped before its first frame, nothing written"
+                + (f" ({self.writer.path} is unchanged)" if existing else ""),
+                exit_code=code,
+            ) from failure
         if self.writer.broken is None:
             try:
                 path = self._finish(t0, failed=reason)

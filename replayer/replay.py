@@ -37,6 +37,7 @@ from inseg_log.config import (
     refuse_unreplayed_changes,
 )
 from inseg_log.errors import ConfigError, InputError, RecordingError
+from inseg_log.frame_notes import FrameNotes
 from inseg_log.manifest import (
     MANIFEST_METADATA,
     SUMMARY_METADATA,
@@ -291,6 +292,9 @@ class ReplaySummary:
     #: "field: recorded -> now" for each run fact a replayed stage reported (e.g. the network's
     #: checkpoint or runtime) that differs from the recording's manifest: payloads will differ.
     changed: list[str] = field(default_factory=list)
+    #: What the replayed stages said about the replayed frames (``Stage.frame_note``), and the
+    #: recording's notes of the stages not run again.
+    notes: FrameNotes = field(default_factory=FrameNotes)
 
     @property
     def ms_per_frame(self) -> float:
@@ -583,6 +587,9 @@ class Replayer:
             finally:
                 writes.shutdown(wait=True, cancel_futures=True)
             pipeline.close()
+            kept = [name for name in self.rec.stages if name not in self.plan.stages]
+            recorded_notes = FrameNotes.from_metadata(self.rec.run_summary)
+            summary.notes.keep_stages(recorded_notes, kept, self.written)
             writer.add_metadata(
                 SUMMARY_METADATA,
                 {
@@ -590,6 +597,7 @@ class Replayer:
                     "processed": str(len(self.replayed)),
                     "skipped": str(len(self.written) - len(self.replayed)),
                     "interrupted": "False",
+                    **summary.notes.to_metadata(),
                 },
             )
             writer.finish()
@@ -697,6 +705,7 @@ class Replayer:
             outputs = result.outputs()
             batch = [(t, outputs[t]) for t in recorded if t in outputs]
             batch += result.timing_messages().items()
+            summary.notes.collect(ctx.index, pipeline.frame_notes(result))
             if job.capture_states:  # the states after exactly this frame
                 batch += pipeline.snapshot_messages(ctx, job.states).items()
             queued.append(writes.submit(_write_frame, writer, ctx.index, ctx.stamp_ns, batch))

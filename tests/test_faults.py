@@ -160,6 +160,23 @@ def test_an_unreadable_source_frame_keeps_the_frames_before_it(tmp_path: Path) -
             np.testing.assert_array_equal(unpack_image(m.message), truth[m.frame])
 
 
+@pytest.mark.parametrize("existing", [False, True])
+def test_a_source_failing_at_its_first_frame_writes_nothing(tmp_path: Path, existing: bool) -> None:
+    path = tmp_path / "run.mcap"
+    if existing:
+        path.write_bytes(b"an earlier recording")
+    with pytest.raises(RecordFailedError) as info:
+        Recorder(BrokenSource(bad=0), _config(), path, stage_classes=TABLE, force=True).run_all()
+    message = str(info.value)
+    assert "frame-0.png: Permission denied" in message and "nothing written" in message
+    assert ("is unchanged" in message) == existing and "\n" not in message
+    assert not (tmp_path / "run.mcap.partial").exists()
+    if existing:  # --force replaces a file with a new recording, never with nothing
+        assert path.read_bytes() == b"an earlier recording"
+    else:
+        assert not path.exists()
+
+
 class _FillingFile:
     """A file that accepts ``room`` bytes, then fails every write with ENOSPC (a full disk)."""
 

@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from inseg_log.commands.progress import print_notes
+from inseg_log.frame_notes import FrameNotes, frame_ranges
 from inseg_log.replayer.reader import Recording
 
 
@@ -54,6 +56,11 @@ def describe(rec: Recording) -> dict[str, Any]:
         "manifest": json.loads(manifest.model_dump_json()) if manifest else None,
         "summary": rec.run_summary,
         "frame_timing": _frame_timing(rec),
+        # what the stages said about frames (e.g. tracking lost): note -> frame ranges
+        "notes": {
+            note: frame_ranges(frames)
+            for note, frames in FrameNotes.from_metadata(rec.run_summary).items()
+        },
     }
 
 
@@ -128,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
             info["processed_frames"], frame["first_ms"], frame["median_ms"], frame["p90_ms"]
         )
         print(f"  {timing.format_line()}")
+    print_notes(FrameNotes.from_metadata(info["summary"]))
     if args.config and manifest:
         print(json.dumps(manifest["config"], indent=2))
     return 0

@@ -67,3 +67,12 @@ def print_summary(summary: Any, first_done: float | None = None) -> None:
         print(f"  stage median ms (after the first frame): {', '.join(parts)}")
     topics = [t for t in summary.channels if not t.startswith(("/timing/", "/snapshot/"))]
     print(f"  channels: {', '.join(topics)} + timing and snapshots")
+    print_notes(getattr(summary, "notes", None))
+
+
+def print_notes(notes: Any) -> None:
+    """The stages' notes on frames (``inseg_log.frame_notes``), one line each, if any."""
+    if notes:
+        print("  notes on frames:")
+        for line in notes.lines():
+            print(f"    {line}")

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from inseg_log.commands.common import add_config_options, command_line, human_bytes
+from inseg_log.commands.progress import print_notes
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -61,4 +62,5 @@ def run(args: argparse.Namespace) -> int:
         f"wrote {summary.path}: {summary.frames_written} frames, {summary.frames_replayed} "
         f"replayed, {summary.ms_per_frame:.1f} ms/frame, {human_bytes(summary.bytes)}"
     )
+    print_notes(summary.notes)
     return 0

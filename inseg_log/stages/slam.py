@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
 from typing import Any
 
@@ -67,11 +68,33 @@ class SlamStage(Stage):
             ),
         }
 
+    def frame_note(self, outputs: Mapping[str, Any]) -> str | None:
+        """Frames not fused: tracking rejected, lost (re-localising) or re-localised and not
+        yet verified, with the kind of reason (its numbers left out, so frames group)."""
+        status = outputs.get(STATUS)
+        if status is None or status.tracking_ok:
+            return None
+        if status.state == "relocalised":
+            return "re-localised against a stored keyframe, not fused until verified"
+        why = reason_kind(status.failure_reason)
+        if status.state == "lost":
+            return f"tracking lost, not fused ({why})"
+        return f"tracking rejected, not fused ({why})"
+
     def snapshot(self) -> dict[str, np.ndarray]:
         return self.slam.snapshot()
 
     def restore(self, state: Mapping[str, np.ndarray]) -> None:
         self.slam.restore(dict(state))
+
+
+def reason_kind(reason: str) -> str:
+    """A tracking failure's reason without its numbers: ``"too few valid depth pixels (0)"`` ->
+    ``"too few valid depth pixels"``, ``"lost: no keyframe verified"`` -> ``"no keyframe
+    verified"``."""
+    text = reason.removeprefix("lost:").strip()
+    text = re.split(r"[\d(]", text, maxsplit=1)[0].strip(" <>=,.:")
+    return text or "no reason given"
 
 
 def _finite(value: float) -> float:
