@@ -19,10 +19,13 @@ class CheckReport:
     messages: int = 0
     channels: int = 0
     problems: list[str] = field(default_factory=list)
+    #: Channels of an inseg-log recording holding other message types than this version records
+    #: there (intact bytes, but no command can read them; ``recover`` cannot fix that).
+    wrong_types: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
-        return not self.problems
+        return not self.problems and not self.wrong_types
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -33,6 +36,7 @@ class CheckReport:
             "channels": self.channels,
             "ok": self.ok,
             "problems": self.problems,
+            "wrong_types": self.wrong_types,
         }
 
 
@@ -40,7 +44,8 @@ def check_file(path: Path) -> CheckReport:
     """Read all of ``path``; the report lists every damaged part (empty when intact).
 
     Checks: chunk CRCs and decompression, the data section CRC, the summary CRC, a footer, and
-    that the summary's message counts match the messages actually read.
+    that the summary's message counts match the messages actually read; for an intact inseg-log
+    recording also that every channel holds the message type this version records there.
     """
     path = Path(path)
     report = CheckReport(path=path)
@@ -68,7 +73,20 @@ def check_file(path: Path) -> CheckReport:
                     f"channel {cid}: the index counts {count} messages, "
                     f"the file holds {per_channel.get(cid, 0)}"
                 )
+    if report.ok:
+        report.wrong_types = _wrong_types(path)
     return report
+
+
+def _wrong_types(path: Path) -> list[str]:
+    from inseg_log.errors import RecordingError
+    from inseg_log.replayer.reader import Recording
+
+    try:
+        with Recording.open(path, check_types=False) as rec:
+            return [line.removeprefix(f"{path}: ") for line in rec.channel_type_mismatches()]
+    except RecordingError:  # pragma: no cover - an intact file opens; the scan says otherwise
+        return []
 
 
 def _statistics(f: Any) -> dict[int, int] | None:

@@ -75,7 +75,9 @@ class RecordedMessage:
 class Recording:
     """A finished (indexed) inseg-log or Foxglove-protobuf MCAP recording."""
 
-    def __init__(self, path: Path, stream: IO[bytes], reader: SeekingReader) -> None:
+    def __init__(
+        self, path: Path, stream: IO[bytes], reader: SeekingReader, check_types: bool = True
+    ) -> None:
         self.path = path
         self._stream = stream
         self._reader = reader
@@ -96,15 +98,18 @@ class Recording:
         self.metadata: dict[str, dict[str, str]] = {}
         for record in reader.iter_metadata():
             self.metadata[record.name] = dict(record.metadata)
-        if MANIFEST_METADATA in self.metadata:  # files of other tools may use these topics too
-            self._check_channel_types()
+        mismatches = self.channel_type_mismatches() if check_types else []
+        if mismatches:
+            raise SchemaMismatchError(mismatches[0])
         self._dynamic = DecoderFactory()
         self._frame_index: list[tuple[int, int]] | None = None
 
     # -- opening ---------------------------------------------------------------------------
     @classmethod
-    def open(cls, path: str | Path) -> Recording:
-        """Open ``path``; raise RecordingError with one line when it is not a usable recording."""
+    def open(cls, path: str | Path, check_types: bool = True) -> Recording:
+        """Open ``path``; raise RecordingError with one line when it is not a usable recording
+        (``check_types=False``: also one whose channels hold other message types than this
+        version records there, see ``channel_type_mismatches``)."""
         path = Path(path)
         if not path.exists():
             raise RecordingError(f"{path}: no such file")
@@ -123,7 +128,7 @@ class Recording:
             if not isinstance(reader, SeekingReader):  # pragma: no cover - files seek
                 raise RecordingError(f"{path}: cannot seek")
             try:
-                return cls(path, stream, reader)
+                return cls(path, stream, reader, check_types)
             except RecordingError:
                 raise
             except _READ_ERRORS as exc:
@@ -209,17 +214,21 @@ class Recording:
             return self.frames
         return [m.frame for m in self.messages(["/pipeline/frame"]) if m.message.processed]
 
-    def _check_channel_types(self) -> None:
-        """SchemaMismatchError when a channel of an inseg-log recording holds another message
-        type than this version records there (every reader would otherwise meet missing fields
-        deep inside a command)."""
-        for topic, info in self.channels.items():
-            want = recorded_type(topic)
-            if want is not None and info.message_count and info.schema_name != want:
-                raise SchemaMismatchError(
-                    f"{self.path}: channel {topic} holds {info.schema_name or 'schemaless'} "
-                    f"messages, expected {want} (a file rewritten by another tool?)"
-                )
+    def channel_type_mismatches(self) -> list[str]:
+        """One line per channel of an inseg-log recording (one with a run manifest) that holds
+        another message type than this version records there; opening raises the first as a
+        SchemaMismatchError (every reader would otherwise meet missing fields deep inside a
+        command). Files of other tools may use these topics for their own types: [] for them."""
+        if MANIFEST_METADATA not in self.metadata:
+            return []
+        return [
+            f"{self.path}: channel {topic} holds {info.schema_name or 'schemaless'} "
+            f"messages, expected {want} (a file rewritten by another tool?)"
+            for topic, info in self.channels.items()
+            if (want := recorded_type(topic)) is not None
+            and info.message_count
+            and info.schema_name != want
+        ]
 
     # -- messages --------------------------------------------------------------------------
     def check_schemas(self, topics: Iterable[str]) -> None:

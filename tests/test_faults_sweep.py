@@ -244,6 +244,33 @@ def test_a_channel_holding_another_message_type_is_one_line_for_every_reader(
     assert not any(p.name != "swapped.mcap" for p in tmp_path.iterdir())
 
 
+def test_check_names_channels_of_another_type(demo_recording: Path, tmp_path: Path):
+    """`check` reads every byte: a rewritten file is intact but no command can read it, and
+    `check` says which channels and that `recover` is not the answer; another tool's file with
+    the same rewrite (no manifest) is fine."""
+    import json
+
+    swapped = tmp_path / "swapped.mcap"
+    _rewrite(demo_recording, swapped, swap={"/features/segments": "foxglove.RawImage",
+                                            "/cluster/image": "inseg.v1.SlamStatus"})  # fmt: skip
+    result = run_cli("check", str(swapped))
+    assert result.returncode == 1, result.stdout + result.stderr
+    lines = [ln for ln in result.stdout.splitlines() if "wrong type:" in ln]
+    assert len(lines) == 2
+    assert "/features/segments holds foxglove.RawImage" in lines[0] + lines[1]
+    assert "/cluster/image holds inseg.v1.SlamStatus" in lines[0] + lines[1]
+    assert "recover" not in result.stdout and "damaged" not in result.stdout
+    report = json.loads(run_cli("check", str(swapped), "--json").stdout)
+    assert not report["ok"] and report["problems"] == [] and len(report["wrong_types"]) == 2
+
+    foreign = tmp_path / "foreign.mcap"
+    _rewrite(demo_recording, foreign, swap={"/features/segments": "foxglove.RawImage"},
+             metadata=False)  # fmt: skip
+    result = run_cli("check", str(foreign))
+    assert result.returncode == 0 and "ok:" in result.stdout, result.stdout
+    assert run_cli("check", str(demo_recording)).returncode == 0
+
+
 def test_train_on_a_folder_without_labels_says_so(tmp_path: Path):
     import cv2
     import numpy as np

@@ -27,8 +27,15 @@ def run(args: argparse.Namespace) -> int:
         )
         for problem in report.problems:
             print(f"  damaged: {problem}")
+        for line in report.wrong_types:
+            print(f"  wrong type: {line}")
         if report.ok:
             print("ok: every CRC checks out, the file is complete")
-        else:
+        elif report.problems:
             print(f"damaged: try `inseg-log recover {args.file} -o FIXED.mcap`")
+        else:
+            print(
+                "intact, but not readable by inseg-log: channels hold other message types than "
+                "it records there"
+            )
     return 0 if report.ok else EXIT_DAMAGED
