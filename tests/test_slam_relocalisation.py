@@ -189,3 +189,33 @@ def test_snapshot_without_keyframe_store_restores(blackout_run):
     assert len(resumed.keyframes) == 0
     a, b = slam.step(*frames[4][:2], SMALL), resumed.step(*frames[4][:2], SMALL)
     np.testing.assert_array_equal(a.pose, b.pose)
+
+
+def test_real_kinect_frames_blackout_and_return(real_data):
+    """The same on real Kinect frames (the 7-Scenes sample): 100 frames tracked, the camera
+    covered for 15 (colour and depth zero), then back at frame 0's view (~52 cm, ~17 deg from
+    where it was). Re-localised within 10 frames, every frame fused after it within 2 cm of the
+    ground truth, none fused with a wrong pose."""
+    from inseg_log.replayer.benchmark import load_frames
+
+    frames = list(load_frames(f"7scenes:{real_data}", 320, 240, 100))
+    seq = [(f.color, f.depth) for f in frames]
+    seq += [(np.zeros_like(frames[0].color), np.zeros_like(frames[0].depth))] * BLACKOUT
+    back = frames[:AFTER]  # the camera is back where the recording started
+    seq += [(f.color, f.depth) for f in back]
+    jump = frames[-1].gt_pose, back[0].gt_pose
+    assert np.linalg.norm(jump[0][:3, 3] - jump[1][:3, 3]) > 0.5
+    slam = DenseSlam(SlamConfig())
+    results = [
+        slam.step(c, d, frames[0].intrinsics, frames[0].gt_pose if n == 0 else None)
+        for n, (c, d) in enumerate(seq)
+    ]
+    after = results[len(frames) + BLACKOUT :]
+    assert all(not r.tracking_ok for r in results[len(frames) : len(frames) + BLACKOUT])
+    fused = [n for n, r in enumerate(after) if r.tracking_ok]
+    assert fused and fused[0] <= 10, [r.state for r in after]
+    assert after[0].state == "relocalised"
+    errors = [np.linalg.norm(after[n].pose[:3, 3] - back[n].gt_pose[:3, 3]) for n in fused]
+    assert max(errors) < 0.02, np.round(errors, 4)
+    assert ate_rmse(np.array([after[n].pose for n in fused]),
+                    np.array([back[n].gt_pose for n in fused])) < 0.02  # fmt: skip
