@@ -219,3 +219,74 @@ def test_real_kinect_frames_blackout_and_return(real_data):
     assert max(errors) < 0.02, np.round(errors, 4)
     assert ate_rmse(np.array([after[n].pose for n in fused]),
                     np.array([back[n].gt_pose for n in fused])) < 0.02  # fmt: skip
+
+
+def _far(i: int, radius: float = 1.9) -> np.ndarray:
+    """Pose i of the arc of ``orbit`` but farther out: ~0.7 m from every keyframe."""
+    target = np.array([0.0, 0.5, 1.5])
+    theta = -0.5 + i / (BEFORE - 1)
+    return look_pose(target + radius * np.array([np.sin(theta), -0.3, -np.cos(theta)]), target)
+
+
+def test_global_registration_fuses_no_wrong_pose_in_a_box_room():
+    """``reloc_global`` on, the camera back far from every keyframe in a room of boxes, whose
+    planes FPFH cannot tell apart: its wrong guesses are refused, nothing is fused wrongly."""
+    scene = make_scene(ROOM)
+    frames = [(*render(scene, orbit(i))[:2], orbit(i)) for i in range(BEFORE)]
+    c, d, _ = frames[-1]
+    frames += [(c, np.zeros_like(d), None)] * BLACKOUT
+    poses = [_far(i) for i in range(24, 36)]
+    frames += [(*render(scene, p)[:2], p) for p in poses]
+    gt = [orbit(i) for i in range(BEFORE)] + [None] * BLACKOUT + poses
+    config = CFG.model_copy(update={"reloc_global": True, "reloc_global_every": 1})
+    _, results = run(config, frames)
+    keyframe_poses = [orbit(i) for i in range(BEFORE)]
+    assert min(pose_distance(p, q)[0] for p in poses for q in keyframe_poses) > 0.5
+    for r, g in zip(results, gt, strict=True):
+        if r.tracking_ok:
+            t, rot = pose_distance(r.pose, g)
+            assert t < 0.03 and rot < 2.0, (r.state, r.reason, t, rot)
+
+
+def test_real_kinect_frames_carried_into_a_half_mapped_view(real_data):
+    """The camera covered after frame 79 of the 7-Scenes sample and uncovered at frame 120
+    (27 cm, 14 deg on, into a view half of which was never mapped; no keyframe within 30 cm).
+    The keyframes cannot bring tracking back; with ``reloc_global`` the whole-map registration
+    does, within 10 frames, and every frame fused after it is within 2 cm of where the
+    uninterrupted run puts it against the ground truth. A snapshot taken while lost restores
+    and continues bit for bit."""
+    from inseg_log.replayer.benchmark import load_frames
+
+    frames = list(load_frames(f"7scenes:{real_data}", 320, 240, 135))
+    k, first = frames[0].intrinsics, frames[0].gt_pose
+    dark = (np.zeros_like(frames[0].color), np.zeros_like(frames[0].depth))
+    head = [(f.color, f.depth) for f in frames[:80]] + [dark] * BLACKOUT
+    tail = frames[120:]
+
+    def steps(slam, seq, start=0):
+        return [slam.step(c, d, k, first if start + n == 0 else None)
+                for n, (c, d) in enumerate(seq)]  # fmt: skip
+
+    reference = steps(DenseSlam(SlamConfig()), [(f.color, f.depth) for f in frames])
+    plain = DenseSlam(SlamConfig())
+    steps(plain, head)
+    assert all(not r.tracking_ok for r in steps(plain, [(f.color, f.depth) for f in tail[:8]]))
+
+    slam = DenseSlam(SlamConfig(reloc_global=True))
+    steps(slam, head)
+    state = slam.snapshot()
+    after = steps(slam, [(f.color, f.depth) for f in tail], start=len(head))
+    fused = [n for n, r in enumerate(after) if r.tracking_ok]
+    assert fused and fused[0] <= 10, [r.state for r in after]
+    assert any(r.reason == "relocalised (global registration)" for r in after[: fused[0]])
+    for n in fused:
+        truth = tail[n].gt_pose[:3, 3]
+        ours = np.linalg.norm(after[n].pose[:3, 3] - truth)
+        uninterrupted = np.linalg.norm(reference[120 + n].pose[:3, 3] - truth)
+        assert ours < uninterrupted + 0.02, (n, ours, uninterrupted)
+
+    restored = DenseSlam(SlamConfig(reloc_global=True))
+    restored.restore(state)
+    again = steps(restored, [(f.color, f.depth) for f in tail], start=len(head))
+    for a, b in zip(after, again, strict=True):
+        assert a.state == b.state and np.array_equal(a.pose, b.pose)

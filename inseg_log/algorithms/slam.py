@@ -32,6 +32,7 @@ import open3d as o3d
 import open3d.core as o3c
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from inseg_log.algorithms.slam_global import PointFeatures, frame_features, map_features, register
 from inseg_log.algorithms.slam_icp import (
     PhotometricTerm,
     icp_point_to_plane,
@@ -177,6 +178,33 @@ class SlamConfig(BaseModel):
         "`reloc_verify_rotation_deg`, with a well-constrained ICP: the pose is verified.",
     )
     reloc_verify_rotation_deg: float = Field(3.0, gt=0, description="See above (degrees).")
+    reloc_global: bool = Field(
+        False,
+        description="When no keyframe (nor the last pose) re-localises a frame, register it "
+        "against the whole map (FPFH matches, seeded RANSAC; inseg_log.algorithms.slam_global) "
+        "and refine that guess by the same ICP: for a camera carried away from every keyframe. "
+        "Off by default: in symmetric synthetic rooms it found 180-degree-wrong poses that "
+        "matched as well as right ones do on real frames (docs/results.md, session 10).",
+    )
+    reloc_global_every: int = Field(
+        4, ge=1, description="Global registration on every n-th lost frame only (~0.3 s each).",
+    )
+    reloc_global_voxel: float = Field(
+        0.03, gt=0, description="Grid (m) of the points described by FPFH for the registration."
+    )
+    reloc_global_hypotheses: int = Field(
+        2000, ge=10, description="RANSAC hypotheses (three matches each) per registration."
+    )
+    reloc_global_min_coverage: float = Field(
+        0.3, gt=0, le=1, description="A view only partly mapped is accepted when at least this "
+        "fraction of its pixels sees the map and `reloc_global_min_overlap_fitness` of those "
+        "match it (with `reloc_max_rmse` and `reloc_min_hessian_eig` as for any candidate).",
+    )
+    reloc_global_min_overlap_fitness: float = Field(
+        0.6, gt=0, le=1, description="See above: the inlier fraction among the pixels that "
+        "see the map. 0.6 is above every wrong candidate measured (<= 0.555, training rooms) "
+        "and below the right ones on the 7-Scenes sample (>= 0.61).",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> SlamConfig:
@@ -269,6 +297,9 @@ class DenseSlam:
         )  # fmt: skip
         self._state = "tracking"  # tracking | lost | relocalised
         self._fails = 0  # rejected frames in a row
+        #: Derived: (fused frames when computed, FPFH descriptors of the map) for the global
+        #: relocalisation; the map changes only when a frame is fused.
+        self._map_features: tuple[int, PointFeatures] | None = None
         # Of the last tracking ICP (per frame, not state): min eigenvalue, and how far (m, deg)
         # the ICP moved the motion model's prediction.
         self._last_min_eig = 0.0
@@ -494,27 +525,8 @@ class DenseSlam:
         ids, _ = self.keyframes.nearest(frame_code(color, depth), cfg.reloc_candidates)
         candidates = [(int(i), self.keyframes.poses[i]) for i in ids] + [(-1, prev)]
         best: tuple[float, float, int, np.ndarray] | None = None
-        kr = render_intrinsics(k, cfg.render_stride)
         for kf, start in candidates:
-            # Two rounds: ICP against the map rendered at the keyframe's pose, then again
-            # (finest levels) against the map rendered at the pose found, which shows what the
-            # current frame sees.
-            pose, fitness = start, -1.0
-            for first in (True, False):
-                blocks = self._view_blocks(depth, k, pose)
-                model = self._render(w, h, k, blocks, pose) if len(blocks) else None
-                if model is None or not np.any(model.depth > 0):
-                    fitness = -1.0
-                    break
-                lv = slice(0, None) if first else slice(-2, None)
-                rel, n_in, n_src, rmse, min_eig = icp_point_to_plane(
-                    vertex, normal, valid, model.vertex, model.normal, kr, np.eye(4),
-                    cfg.reloc_icp_strides[lv], cfg.reloc_icp_iterations[lv],
-                    cfg.reloc_icp_max_dist[lv], cfg.icp_min_cos, cfg.icp_min_step,
-                    cfg.icp_damping,
-                )  # fmt: skip
-                fitness = n_in / max(n_src, 1)
-                pose = pose @ rel
+            pose, fitness, rmse, min_eig, _ = self._refine(start, depth, vertex, normal, valid, k)
             if (
                 fitness >= cfg.reloc_min_inlier_fraction
                 and rmse <= cfg.reloc_max_rmse
@@ -522,10 +534,75 @@ class DenseSlam:
                 and (best is None or fitness > best[0])
             ):
                 best = (fitness, rmse, kf, pose)
-        if best is None:
-            return prev, False, "lost: no keyframe verified", float("nan"), float("nan"), -1
-        fitness, rmse, kf, pose = best
-        return pose, True, f"relocalised (keyframe {kf})", fitness, rmse, kf
+        if best is not None:
+            fitness, rmse, kf, pose = best
+            return pose, True, f"relocalised (keyframe {kf})", fitness, rmse, kf
+        if cfg.reloc_global and self._frames % cfg.reloc_global_every == 0:
+            found = self._relocalise_globally(depth, vertex, normal, valid, k)
+            if found is not None:
+                pose, fitness, rmse = found
+                return pose, True, "relocalised (global registration)", fitness, rmse, -1
+        return prev, False, "lost: no keyframe verified", float("nan"), float("nan"), -1
+
+    def _refine(
+        self, start: np.ndarray, depth: np.ndarray, vertex: np.ndarray, normal: np.ndarray,
+        valid: np.ndarray, k: np.ndarray,
+    ) -> tuple[np.ndarray, float, float, float, float]:  # fmt: skip
+        """Relocalisation ICP from ``start``: against the map rendered at ``start``, then again
+        (finest levels) against the map rendered at the pose found, which shows what the frame
+        sees. Returns (pose, inlier fraction (-1: nothing rendered), rmse, min eigenvalue,
+        coverage: the fraction of the frame's valid pixels at which the last render sees the
+        map)."""
+        cfg = self.config
+        h, w = depth.shape
+        s = cfg.render_stride
+        kr = render_intrinsics(k, s)
+        pose, fitness, rmse, min_eig, coverage = start, -1.0, float("nan"), 0.0, 0.0
+        for first in (True, False):
+            blocks = self._view_blocks(depth, k, pose)
+            model = self._render(w, h, k, blocks, pose) if len(blocks) else None
+            if model is None or not np.any(model.depth > 0):
+                return pose, -1.0, float("nan"), 0.0, 0.0
+            lv = slice(0, None) if first else slice(-2, None)
+            rel, n_in, n_src, rmse, min_eig = icp_point_to_plane(
+                vertex, normal, valid, model.vertex, model.normal, kr, np.eye(4),
+                cfg.reloc_icp_strides[lv], cfg.reloc_icp_iterations[lv],
+                cfg.reloc_icp_max_dist[lv], cfg.icp_min_cos, cfg.icp_min_step,
+                cfg.icp_damping,
+            )  # fmt: skip
+            fitness = n_in / max(n_src, 1)
+            sees = valid[::s, ::s][: model.depth.shape[0], : model.depth.shape[1]]
+            coverage = float(np.mean(model.depth[sees] > 0)) if sees.any() else 0.0
+            pose = pose @ rel
+        return pose, fitness, rmse, min_eig, coverage
+
+    def _relocalise_globally(
+        self, depth: np.ndarray, vertex: np.ndarray, normal: np.ndarray, valid: np.ndarray,
+        k: np.ndarray,
+    ) -> tuple[np.ndarray, float, float] | None:  # fmt: skip
+        """The frame registered against the whole map (``slam_global``), refined by ICP and
+        accepted when it matches the map as a keyframe candidate must, or, for a view only
+        partly mapped, when enough of it sees the map and nearly all of that matches.
+        Returns (pose, fitness, rmse) or None."""
+        cfg = self.config
+        voxel = cfg.reloc_global_voxel
+        if self._map_features is None or self._map_features[0] != self._fused:
+            self._map_features = (self._fused, map_features(self.map.grid, voxel))
+        frame = frame_features(vertex, valid, voxel)
+        guess = register(frame, self._map_features[1], 2 * voxel, cfg.reloc_global_hypotheses,
+                         seed=self._frames)  # fmt: skip
+        if guess is None:
+            return None
+        pose, fitness, rmse, min_eig, coverage = self._refine(
+            guess[0], depth, vertex, normal, valid, k
+        )
+        matches = fitness >= cfg.reloc_min_inlier_fraction or (
+            coverage >= cfg.reloc_global_min_coverage
+            and fitness >= cfg.reloc_global_min_overlap_fitness * coverage
+        )
+        if matches and rmse <= cfg.reloc_max_rmse and min_eig >= cfg.reloc_min_hessian_eig:
+            return pose, fitness, rmse
+        return None
 
     def _fuse_and_render(self, depth: np.ndarray, pose: np.ndarray, k: np.ndarray, w: int, h: int):
         cfg = self.config
@@ -596,6 +673,7 @@ class DenseSlam:
         and normal maps are taken from the snapshot.
         """
         self.map.restore({k[4:]: v for k, v in state.items() if k.startswith("map/")})
+        self._map_features = None
         self._pose = np.array(state["pose"], np.float64) if bool(state["has_pose"]) else None
         self._velocity = np.array(state["velocity"], np.float64)
         self._frames = int(state["frames"])
