@@ -87,7 +87,20 @@ def test_slam_note_says_which_frames_were_not_fused() -> None:
         "tracking rejected, not fused (too few valid depth pixels)"
     )
     assert stage.frame_note({STATUS: lost}) == "tracking lost, not fused (no keyframe verified)"
-    assert "re-localised" in stage.frame_note({STATUS: found})
+    assert stage.frame_note({STATUS: found}) == (
+        "re-localised from a keyframe, not fused until verified"
+    )
+    globally = SlamStatus(
+        tracking_ok=False, state="relocalised", failure_reason="relocalised (global registration)"
+    )
+    assert "whole-map registration" in stage.frame_note({STATUS: globally})
+    verifying = SlamStatus(
+        tracking_ok=False, state="relocalised",
+        failure_reason="relocalised, verifying (ICP moved 0.031 m, 1.2 deg)",
+    )
+    assert stage.frame_note({STATUS: verifying}) == (
+        "re-localised, not fused until a tracked frame verifies it"
+    )
 
 
 @pytest.fixture(scope="module")

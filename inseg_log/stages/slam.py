@@ -75,7 +75,10 @@ class SlamStage(Stage):
         if status is None or status.tracking_ok:
             return None
         if status.state == "relocalised":
-            return "re-localised against a stored keyframe, not fused until verified"
+            if "verifying" in status.failure_reason:
+                return "re-localised, not fused until a tracked frame verifies it"
+            how = "whole-map registration" if "global" in status.failure_reason else "a keyframe"
+            return f"re-localised from {how}, not fused until verified"
         why = reason_kind(status.failure_reason)
         if status.state == "lost":
             return f"tracking lost, not fused ({why})"
