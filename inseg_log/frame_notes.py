@@ -27,15 +27,23 @@ def frame_ranges(frames: Iterable[int]) -> str:
     return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
 
 
+#: Most frames a notes string may name (a damaged "0-2000000000" must not fill the memory).
+MAX_NOTED_FRAMES = 10_000_000
+
+
 def parse_frame_ranges(text: str) -> list[int]:
-    """The frames of a :func:`frame_ranges` string."""
+    """The frames of a :func:`frame_ranges` string; ValueError when it is not one, or names
+    more than ``MAX_NOTED_FRAMES`` frames."""
     frames: list[int] = []
     for part in text.split(","):
         part = part.strip()
         if not part:
             continue
         first, _, last = part.partition("-")
-        frames.extend(range(int(first), int(last or first) + 1))
+        a, b = int(first), int(last or first)
+        if a < 0 or b < a or len(frames) + b - a >= MAX_NOTED_FRAMES:
+            raise ValueError(f"not a frame range: {part!r}")
+        frames.extend(range(a, b + 1))
     return frames
 
 

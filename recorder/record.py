@@ -285,7 +285,7 @@ class Recorder:
         self._last_done = done
         self._processed_count += 1
         self._since_restore.append((ctx, inputs))
-        self.summary.notes.collect(ctx.index, self.pipeline.frame_notes(result))
+        notes = self.pipeline.frame_notes(result)
         interval = self.config.recorder.snapshot_interval
         states = None
         if job.states:
@@ -305,7 +305,7 @@ class Recorder:
         walls = [(name, run.wall_ms) for name, run in result.runs.items()]
         self.wait_written()
         self._pending = self._writer_thread().submit(
-            self._write_outputs, ctx, messages, walls, states, frame_ms
+            self._write_outputs, ctx, messages, walls, states, frame_ms, notes
         )
         return ctx, inputs, result
 
@@ -326,9 +326,11 @@ class Recorder:
         walls: list[tuple[str, float]],
         states: dict[str, dict[str, np.ndarray]] | None,
         frame_ms: float,
+        notes: dict[str, str | None],
     ) -> None:
         """Write one processed frame's recorded outputs and timings (``messages``) and its
-        snapshots, then its processed status (in the writer thread; see ``_complete_oldest``)."""
+        snapshots, then its processed status (in the writer thread; see ``_complete_oldest``);
+        its ``notes`` (stage -> ``frame_note``) count once the frame is written."""
         if states is not None:
             messages = messages + list(self.pipeline.snapshot_messages(ctx, states).items())
         with self._lock:
@@ -339,6 +341,7 @@ class Recorder:
                 self.summary.stage_ms.setdefault(name, []).append(wall_ms)
         self._write_status(ctx, processed=True)
         self.summary.frame_ms.append(frame_ms)
+        self.summary.notes.collect(ctx.index, notes)
 
     def _writer_thread(self) -> ThreadPoolExecutor:
         if self._writes is None:
@@ -472,11 +475,12 @@ class Recorder:
                 self._mark_unfinished(f"failed: {reason}")
         with suppress(Exception):  # a second error while cleaning up must not hide the first
             self.pipeline.close()
-        kept = self.summary.frames
-        if kept == 0:  # nothing of this run to keep: leave no empty file (nor replace one)
-            with self._lock:
+        with self._lock:  # a live source's thread may still be writing frames
+            kept = self.summary.frames
+            if kept == 0:  # nothing of this run to keep: leave no empty file (nor replace one)
                 self._closed = True
                 self.writer.abort()
+        if kept == 0:
             existing = self.writer.path.exists()
             raise RecordFailedError(
                 f"{reason}; recording stopped before its first frame, nothing written"

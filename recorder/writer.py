@@ -109,6 +109,11 @@ class RecordingWriter:
         self.path = Path(path)
         check_output(self.path, force)
         self._tmp = partial_path(self.path)
+        if self._tmp.exists() and not force:  # an earlier run's frames, waiting for `recover`
+            raise OutputExistsError(
+                f"{self._tmp} exists: a recording that did not finish; `inseg-log recover "
+                f"{self._tmp} -o FIXED.mcap` keeps its frames, or pass --force to overwrite it"
+            )
         self._file: BinaryIO = open_output(self._tmp)
         self._good_offset = 0  # end of the last record known to be written completely
         #: Set once a write failed: the file's tail is unknown, nothing more may be written.

@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict
 
 from inseg_log.arrays import header, pack_array, unpack_array
 from inseg_log.camera import COLOR, DEPTH
-from inseg_log.errors import RecordFailedError
+from inseg_log.errors import OutputExistsError, RecordFailedError
 from inseg_log.recorder import writer as writer_module
 from inseg_log.recorder.record import Recorder
 from inseg_log.recorder.recover import recover
@@ -175,6 +175,19 @@ def test_a_source_failing_at_its_first_frame_writes_nothing(tmp_path: Path, exis
         assert path.read_bytes() == b"an earlier recording"
     else:
         assert not path.exists()
+
+
+def test_an_unfinished_recording_is_not_overwritten_without_force(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    partial = tmp_path / "run.mcap.partial"
+    partial.write_bytes(b"frames of a recording killed mid-way")
+    with pytest.raises(OutputExistsError) as info:
+        _recorder(path).run_all()
+    message = str(info.value)
+    assert str(partial) in message and "recover" in message and "\n" not in message
+    assert partial.read_bytes() == b"frames of a recording killed mid-way" and not path.exists()
+    Recorder(TinySource(6), _config(), path, stage_classes=TABLE, force=True).run_all()
+    assert path.exists() and not partial.exists()
 
 
 class _FillingFile:

@@ -50,6 +50,8 @@ def test_notes_group_by_text_count_each_frame_once_and_survive_metadata() -> Non
     back = FrameNotes.from_metadata(notes.to_metadata())
     assert back.items() == notes.items()
     assert FrameNotes.from_metadata({"notes": "not json"}).items() == []
+    damaged = {"notes": '{"slam: tracking lost": "0-2000000000"}'}  # a hand-edited file
+    assert FrameNotes.from_metadata(damaged).items() == []
 
     kept = FrameNotes()
     kept.keep_stages(back, ["slam"], frames=[5, 6])
@@ -79,7 +81,12 @@ def test_slam_note_says_which_frames_were_not_fused() -> None:
     )
     lost = SlamStatus(tracking_ok=False, state="lost", failure_reason="lost: no keyframe verified")
     found = SlamStatus(
-        tracking_ok=False, state="relocalised", failure_reason="relocalised (keyframe 2)"
+        tracking_ok=False, state="relocalised", failure_reason="relocalised (keyframe 2)",
+        keyframe=2,
+    )
+    from_last = SlamStatus(
+        tracking_ok=False, state="relocalised", failure_reason="relocalised (keyframe -1)",
+        keyframe=-1,
     )
     assert stage.frame_note({STATUS: ok}) is None
     assert stage.frame_note({}) is None
@@ -90,12 +97,16 @@ def test_slam_note_says_which_frames_were_not_fused() -> None:
     assert stage.frame_note({STATUS: found}) == (
         "re-localised from a keyframe, not fused until verified"
     )
+    assert stage.frame_note({STATUS: from_last}) == (
+        "re-localised from the last pose, not fused until verified"
+    )
     globally = SlamStatus(
-        tracking_ok=False, state="relocalised", failure_reason="relocalised (global registration)"
+        tracking_ok=False, state="relocalised", failure_reason="relocalised (global registration)",
+        keyframe=-1,
     )
     assert "whole-map registration" in stage.frame_note({STATUS: globally})
     verifying = SlamStatus(
-        tracking_ok=False, state="relocalised",
+        tracking_ok=False, state="relocalised", keyframe=-1,
         failure_reason="relocalised, verifying (ICP moved 0.031 m, 1.2 deg)",
     )
     assert stage.frame_note({STATUS: verifying}) == (

@@ -89,3 +89,23 @@ def test_register_gives_up_without_agreeing_matches() -> None:
     assert register(noise, other, 2 * VOXEL, 500, seed=0, min_inliers=30) is None
     empty = PointFeatures(np.zeros((0, 3)), np.zeros((0, 33)))
     assert register(empty, other, 2 * VOXEL, 500, seed=0) is None
+
+
+def test_the_order_of_the_points_does_not_matter() -> None:
+    """Open3D hands the map's surface points out in a thread-dependent order (and another one
+    after a snapshot is restored): the same point set must give the same descriptors and the
+    same pose, bit for bit."""
+    world = bumpy_surface(seed=5, n=20000)
+    facing = np.tile([0.0, 0.0, -1.0], (len(world), 1))
+    truth = motion(20.0, (0.2, 0.1, -0.1))
+    inv = np.linalg.inv(truth)
+    source = point_features(world[world[:, 0] > 0] @ inv[:3, :3].T + inv[:3, 3], VOXEL)
+    a = point_features(world, VOXEL, facing=facing)
+    shuffled = np.random.default_rng(6).permutation(len(world))
+    b = point_features(world[shuffled], VOXEL, facing=facing[shuffled])
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.features, b.features)
+    pa = register(source, a, 2 * VOXEL, 1000, seed=3)
+    pb = register(source, b, 2 * VOXEL, 1000, seed=3)
+    assert pa is not None and pb is not None
+    assert np.array_equal(pa[0], pb[0]) and pa[1] == pb[1]

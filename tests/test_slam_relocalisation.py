@@ -228,9 +228,31 @@ def _far(i: int, radius: float = 1.9) -> np.ndarray:
     return look_pose(target + radius * np.array([np.sin(theta), -0.3, -np.cos(theta)]), target)
 
 
-def test_global_registration_fuses_no_wrong_pose_in_a_box_room():
+def test_global_registration_fuses_no_wrong_pose_in_a_box_room(monkeypatch):
     """``reloc_global`` on, the camera back far from every keyframe in a room of boxes, whose
-    planes FPFH cannot tell apart: its wrong guesses are refused, nothing is fused wrongly."""
+    planes FPFH cannot tell apart: its wrong guesses are refused, what it accepts is right, and
+    nothing is fused wrongly."""
+    import inseg_log.algorithms.slam as slam_module
+
+    attempts: list[tuple[np.ndarray | None, object]] = []
+    accepted: list[tuple[int, tuple]] = []  # (frame, what _relocalise_globally returned)
+    register, accept = slam_module.register, DenseSlam._relocalise_globally
+
+    def spy_register(*args, **kwargs):
+        guess = register(*args, **kwargs)
+        attempts.append((None if guess is None else guess[0], None))
+        return guess
+
+    def spy_accept(self, *args):
+        found = accept(self, *args)
+        if attempts:
+            attempts[-1] = (attempts[-1][0], found)
+        if found is not None:
+            accepted.append((self._frames, found))  # frames before this one = its index
+        return found
+
+    monkeypatch.setattr(slam_module, "register", spy_register)
+    monkeypatch.setattr(DenseSlam, "_relocalise_globally", spy_accept)
     scene = make_scene(ROOM)
     frames = [(*render(scene, orbit(i))[:2], orbit(i)) for i in range(BEFORE)]
     c, d, _ = frames[-1]
@@ -246,6 +268,13 @@ def test_global_registration_fuses_no_wrong_pose_in_a_box_room():
         if r.tracking_ok:
             t, rot = pose_distance(r.pose, g)
             assert t < 0.03 and rot < 2.0, (r.state, r.reason, t, rot)
+    guesses = [(guess, found) for guess, found in attempts if guess is not None]
+    assert guesses  # the registration ran and proposed poses ...
+    wrong = [found for g, found in guesses if min(pose_distance(g, p)[0] for p in poses) > 0.3]
+    assert wrong and all(found is None for found in wrong)  # ... wrong ones, all refused
+    for frame, found in accepted:  # right ones may be accepted, and then are right
+        t, rot = pose_distance(found[0], gt[frame])
+        assert t < 0.03 and rot < 2.0
 
 
 def test_real_kinect_frames_carried_into_a_half_mapped_view(real_data):

@@ -187,7 +187,8 @@ class SlamConfig(BaseModel):
         "matched as well as right ones do on real frames (docs/results.md, session 10).",
     )
     reloc_global_every: int = Field(
-        4, ge=1, description="Global registration on every n-th lost frame only (~0.3 s each).",
+        4, ge=1, description="While lost, the registration runs on every n-th frame (by the "
+        "frame count) only: ~0.3-0.5 s each on two cores, growing with the map.",
     )
     reloc_global_voxel: float = Field(
         0.03, gt=0, description="Grid (m) of the points described by FPFH for the registration."
@@ -366,7 +367,7 @@ class DenseSlam:
                 pose = self._pose
         elif self._state == "lost":
             pose, relocalised, reason, fitness, rmse, keyframe = self._relocalise(
-                color, depth, vertex, normal, valid, n_valid, k, w, h
+                color, depth, vertex, normal, valid, n_valid, k
             )
             ok = False  # a relocalised frame is not fused: the next tracked frame verifies it
         else:
@@ -390,6 +391,7 @@ class DenseSlam:
             state = "relocalised"
         elif ok:
             state, self._fails = "tracking", 0
+            self._map_features = None  # found again: the map will change
         else:
             self._fails += 1
             lost = self._state in ("lost", "relocalised") or self._fails >= cfg.lost_after
@@ -512,7 +514,7 @@ class DenseSlam:
 
     def _relocalise(
         self, color: np.ndarray, depth: np.ndarray, vertex: np.ndarray, normal: np.ndarray,
-        valid: np.ndarray, n_valid: int, k: np.ndarray, w: int, h: int,
+        valid: np.ndarray, n_valid: int, k: np.ndarray,
     ) -> tuple[np.ndarray, bool, str, float, float, int]:  # fmt: skip
         """Try the most similar keyframes (and the last pose): ICP against the map rendered at
         each; accept the best one passing the strict checks. Returns (pose, found, reason,

@@ -47,11 +47,19 @@ def point_features(
     without it, towards the origin (a camera-frame cloud): both sides must agree, since FPFH
     depends on the normals' signs.
     """
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    # In a canonical order, before and after the grid: the map's points come out of Open3D in
+    # a thread-dependent order, and the neighbour sums (normals, FPFH) and the matches' ties
+    # follow the order; sorted, the same point set always gives the same descriptors.
+    points = np.asarray(points, np.float64)
+    order = _canonical(points)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[order]))
     if facing is not None:
-        cloud.normals = o3d.utility.Vector3dVector(np.asarray(facing, np.float64))
+        cloud.normals = o3d.utility.Vector3dVector(np.asarray(facing, np.float64)[order])
     cloud = cloud.voxel_down_sample(voxel)
-    reference = np.asarray(cloud.normals).copy() if facing is not None else None
+    grid_points = np.asarray(cloud.points)
+    order = _canonical(grid_points)
+    reference = np.asarray(cloud.normals)[order] if facing is not None else None
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(grid_points[order]))
     cloud.estimate_normals(
         o3d.geometry.KDTreeSearchParamHybrid(radius=NORMAL_RADIUS_VOXELS * voxel, max_nn=30)
     )
@@ -64,6 +72,11 @@ def point_features(
     search = o3d.geometry.KDTreeSearchParamHybrid(radius=FEATURE_RADIUS_VOXELS * voxel, max_nn=100)
     fpfh = o3d.pipelines.registration.compute_fpfh_feature(cloud, search)
     return PointFeatures(np.asarray(cloud.points), np.asarray(fpfh.data).T.copy())
+
+
+def _canonical(points: np.ndarray) -> np.ndarray:
+    """Indices (N,) sorting (N, 3) points by x, then y, then z."""
+    return np.lexsort(points.T[::-1]) if len(points) else np.zeros(0, np.int64)
 
 
 def mutual_matches(source: PointFeatures, target: PointFeatures) -> tuple[np.ndarray, np.ndarray]:
@@ -174,7 +187,8 @@ def register(
     n_best = int(counts.max())
     if n_best < min_inliers:
         return None
-    inside = np.sum((p @ r[best].T + t[best] - q) ** 2, axis=1) < inlier_dist * inlier_dist
+    moved = np.einsum("ij,mj->mi", r[best], p) + t[best]  # as _inliers does
+    inside = np.sum((moved - q) ** 2, axis=1) < inlier_dist * inlier_dist
     r_fit, t_fit = rigid_fits(p[inside][None], q[inside][None])  # refit on all agreeing matches
     pose = np.eye(4)
     pose[:3, :3], pose[:3, 3] = r_fit[0], t_fit[0]

@@ -77,7 +77,12 @@ class SlamStage(Stage):
         if status.state == "relocalised":
             if "verifying" in status.failure_reason:
                 return "re-localised, not fused until a tracked frame verifies it"
-            how = "whole-map registration" if "global" in status.failure_reason else "a keyframe"
+            if status.keyframe >= 0:
+                how = "a keyframe"
+            elif "global" in status.failure_reason:
+                how = "whole-map registration"
+            else:
+                how = "the last pose"
             return f"re-localised from {how}, not fused until verified"
         why = reason_kind(status.failure_reason)
         if status.state == "lost":
