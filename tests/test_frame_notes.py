@@ -94,6 +94,9 @@ def test_slam_note_says_which_frames_were_not_fused() -> None:
         "tracking rejected, not fused (too few valid depth pixels)"
     )
     assert stage.frame_note({STATUS: lost}) == "tracking lost, not fused (no keyframe verified)"
+    at_gt = SlamStatus(tracking_ok=False, state="ground_truth", pose_source="ground_truth",
+                       failure_reason="too few valid depth pixels (0)")  # fmt: skip
+    assert stage.frame_note({STATUS: at_gt}) == "not fused (too few valid depth pixels)"
     assert stage.frame_note({STATUS: found}) == (
         "re-localised from a keyframe, not fused until verified"
     )

@@ -85,6 +85,8 @@ class SlamStage(Stage):
                 how = "the last pose"
             return f"re-localised from {how}, not fused until verified"
         why = reason_kind(status.failure_reason)
+        if status.pose_source == "ground_truth":  # nothing is tracked: only fusion is skipped
+            return f"not fused ({why})"
         if status.state == "lost":
             return f"tracking lost, not fused ({why})"
         return f"tracking rejected, not fused ({why})"
