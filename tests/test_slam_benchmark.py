@@ -78,3 +78,42 @@ def test_a_crashing_open3d_fails_cleanly(frames):
 
     with pytest.raises(RuntimeError, match="crashed"):
         run_open3d_isolated(frames[:2], target=_crash)
+
+
+def test_blackout_cli_reports_when_tracking_came_back(tmp_path, capsys):
+    """`--blackout 30:5:10`: 30 frames tracked, 5 dark, back at frame 10's view. The jump is
+    the ground truth's; tracking comes back and the frames fused after it are near the GT."""
+    from inseg_log.algorithms.slam_keyframes import pose_distance
+
+    out = tmp_path / "blackout.json"
+    args = ["bench-slam", "synthetic:seed=1000", "--frames", "40", "--width", "160",
+            "--height", "120", "--blackout", "30:5:10", "--json", str(out)]  # fmt: skip
+    assert main(args) == 0
+    (run,) = json.loads(out.read_text())["blackouts"]
+    gt = [f.gt_pose for f in SyntheticSource(SyntheticConfig(seed=1000, frames=40, width=160,
+                                                                height=120))]  # fmt: skip
+    jump = pose_distance(gt[29], gt[10])
+    assert run["jump_m"] == pytest.approx(jump[0]) and run["jump_deg"] == pytest.approx(jump[1])
+    assert run["blackout"] == {"start": 30, "length": 5, "resume": 10}
+    assert run["frames_after"] == 30 and run["states_after"][0] == "lost"
+    assert run["relocalised_after_frames"] is not None and "relocalised" in run["relocalised_how"]
+    assert run["fused_again_after_frames"] > run["relocalised_after_frames"]
+    assert run["error_vs_gt_rms_cm"] < 2.0 and run["error_vs_gt_max_cm"] < 3.0
+    assert "re-localised" in capsys.readouterr().out
+
+
+def test_blackout_bad_input_is_one_line(capsys):
+    from inseg_log.replayer.slam_blackout import Blackout
+
+    assert Blackout.parse("30:5") == Blackout(30, 5, 35)
+    assert Blackout.parse("30:5:10") == Blackout(30, 5, 10)
+    for bad in ("30", "0:5", "30:0", "a:b", "30:5:-1", "1:2:3:4"):
+        with pytest.raises(ValueError, match="--blackout"):
+            Blackout.parse(bad)
+    assert main(["bench-slam", SPEC, "--blackout", "x"]) == 2
+    assert main(["bench-slam", SPEC, "--frames", "6", "--width", "160", "--height", "120",
+                 "--blackout", "4:5"]) == 2  # fmt: skip
+    assert main(["bench-slam", SPEC, "--first", "2", "--blackout", "4:5"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(line.startswith("inseg-log bench-slam: error:") for line in err)
+    assert "raise --frames" in err[1] and "--first" in err[2]

@@ -2,6 +2,7 @@
 
 inseg-log bench-slam SOURCE [SOURCE ...] [--first N] [--frames N] [--calibrate-depth-scale N|A-B]
     [--also-raw] [--json OUT] [--no-open3d] [--set slam.K=V]
+inseg-log bench-slam SOURCE [SOURCE ...] --blackout START:LENGTH[:RESUME] [--frames N] [--json OUT]
 """
 
 from __future__ import annotations
@@ -51,6 +52,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, metavar="OUT", help="write the results as JSON")
     parser.add_argument(
         "--no-open3d", action="store_true", help="run our SLAM only (no Open3D baseline)"
+    )
+    parser.add_argument(
+        "--blackout",
+        metavar="START:LENGTH[:RESUME]",
+        help="instead: tracking loss and relocalisation. Frames 0..START-1 tracked, LENGTH dark "
+        "frames (colour and depth zero), then on from frame RESUME (default START+LENGTH; "
+        "earlier: back to a mapped view). Reports when tracking came back and the error after it "
+        "against the ground truth and an uninterrupted run (our SLAM only)",
     )
     add_config_options(parser)
 
@@ -112,6 +121,9 @@ def run(args: argparse.Namespace) -> int:
     def log(message: str) -> None:
         print(message, file=sys.stderr)
 
+    if args.blackout is not None:
+        return _run_blackouts(args, config)
+
     for spec in args.sources:
         need = max(args.first + args.frames, calibrate[1] + 1 if calibrate else 0)
         frames = list(open_source(spec, args.width, args.height, frames=need))
@@ -150,6 +162,39 @@ def run(args: argparse.Namespace) -> int:
             "cpu_count": os.cpu_count(),
             "slam_config": config.model_dump(mode="json"),
             "sequences": results,
+        }
+        args.json.write_text(json.dumps(doc, indent=2) + "\n")
+    return 0
+
+
+def _run_blackouts(args: argparse.Namespace, config) -> int:
+    from inseg_log.errors import InputError
+    from inseg_log.replayer.slam_blackout import Blackout, blackout_run, format_blackout
+    from inseg_log.sources.spec import open_source
+
+    if args.first != 0 or args.calibrate_depth_scale is not None or args.also_raw:
+        raise InputError("--blackout runs from frame 0: no --first, --calibrate-depth-scale "
+                         "or --also-raw with it")  # fmt: skip
+    try:
+        blackout = Blackout.parse(args.blackout)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    results = []
+    for spec in args.sources:
+        frames = list(open_source(spec, args.width, args.height, frames=args.frames))
+        try:
+            result = blackout_run(spec, frames, config, blackout)
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
+        print(format_blackout(result))
+        results.append(result)
+    if args.json:
+        doc = {
+            "command": command_line(),
+            "load_average": list(os.getloadavg()),
+            "cpu_count": os.cpu_count(),
+            "slam_config": config.model_dump(mode="json"),
+            "blackouts": results,
         }
         args.json.write_text(json.dumps(doc, indent=2) + "\n")
     return 0
