@@ -12,8 +12,12 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from inseg_log.commands.common import add_config_options, command_line, config_from_args
+
+if TYPE_CHECKING:
+    from inseg_log.algorithms.slam import SlamConfig
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -167,7 +171,8 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_blackouts(args: argparse.Namespace, config) -> int:
+def _run_blackouts(args: argparse.Namespace, config: SlamConfig) -> int:
+    """``--blackout``: the tracking-loss measure on every source (replayer/slam_blackout.py)."""
     from inseg_log.errors import InputError
     from inseg_log.replayer.slam_blackout import Blackout, blackout_run, format_blackout
     from inseg_log.sources.spec import open_source
