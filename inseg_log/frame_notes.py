@@ -93,12 +93,15 @@ class FrameNotes:
             rows.append(f"(+{len(self._frames) - limit} more notes: `inseg-log info --json`)")
         return rows
 
+    def ranges(self) -> dict[str, str]:
+        """Note -> its frames as :func:`frame_ranges` text (JSON-able)."""
+        return {note: frame_ranges(frames) for note, frames in self.items()}
+
     def to_metadata(self) -> dict[str, str]:
         """``{NOTES_KEY: json}`` for the summary metadata; {} without notes."""
         if not self._frames:
             return {}
-        data = {note: frame_ranges(frames) for note, frames in self.items()}
-        return {NOTES_KEY: json.dumps(data, separators=(",", ":"))}
+        return {NOTES_KEY: json.dumps(self.ranges(), separators=(",", ":"))}
 
     @classmethod
     def from_metadata(cls, metadata: Mapping[str, Any]) -> FrameNotes:

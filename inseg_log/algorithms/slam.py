@@ -298,9 +298,9 @@ class DenseSlam:
         )  # fmt: skip
         self._state = "tracking"  # tracking | lost | relocalised
         self._fails = 0  # rejected frames in a row
-        #: Derived: (fused frames when computed, FPFH descriptors of the map) for the global
-        #: relocalisation; the map changes only when a frame is fused.
-        self._map_features: tuple[int, PointFeatures] | None = None
+        #: Derived: FPFH descriptors of the map for the global relocalisation, computed on the
+        #: first attempt and dropped whenever the map changes (a frame fused, a restore).
+        self._map_features: PointFeatures | None = None
         # Of the last tracking ICP (per frame, not state): min eigenvalue, and how far (m, deg)
         # the ICP moved the motion model's prediction.
         self._last_min_eig = 0.0
@@ -391,7 +391,6 @@ class DenseSlam:
             state = "relocalised"
         elif ok:
             state, self._fails = "tracking", 0
-            self._map_features = None  # found again: the map will change
         else:
             self._fails += 1
             lost = self._state in ("lost", "relocalised") or self._fails >= cfg.lost_after
@@ -588,10 +587,10 @@ class DenseSlam:
         Returns (pose, fitness, rmse) or None."""
         cfg = self.config
         voxel = cfg.reloc_global_voxel
-        if self._map_features is None or self._map_features[0] != self._fused:
-            self._map_features = (self._fused, map_features(self.map.grid, voxel))
+        if self._map_features is None:
+            self._map_features = map_features(self.map.grid, voxel)
         frame = frame_features(vertex, valid, voxel)
-        guess = register(frame, self._map_features[1], 2 * voxel, cfg.reloc_global_hypotheses,
+        guess = register(frame, self._map_features, 2 * voxel, cfg.reloc_global_hypotheses,
                          seed=self._frames)  # fmt: skip
         if guess is None:
             return None
@@ -617,6 +616,7 @@ class DenseSlam:
         kt_int = o3c.Tensor(k_int, o3c.float64)
         blocks = self.map.frustum_blocks(depth, kt, ext, cfg.depth_max, cfg.trunc_voxels)
         self.map.integrate(blocks, depth, kt_int, ext, cfg.depth_max, cfg.trunc_voxels)
+        self._map_features = None  # the map changed
         self._fused += 1
         self._pose = np.array(pose, np.float64)
         keys = blocks.numpy()

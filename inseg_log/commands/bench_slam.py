@@ -160,15 +160,20 @@ def run(args: argparse.Namespace) -> int:
         results.append(result)
     print(format_results(results))
     if args.json:
-        doc = {
-            "command": command_line(),
-            "load_average": list(os.getloadavg()),
-            "cpu_count": os.cpu_count(),
-            "slam_config": config.model_dump(mode="json"),
-            "sequences": results,
-        }
-        args.json.write_text(json.dumps(doc, indent=2) + "\n")
+        _write_json(args.json, config, "sequences", results)
     return 0
+
+
+def _write_json(path: Path, config: SlamConfig, key: str, results: list) -> None:
+    """The JSON document: the command, the load, the SLAM config and ``results`` under ``key``."""
+    doc = {
+        "command": command_line(),
+        "load_average": list(os.getloadavg()),
+        "cpu_count": os.cpu_count(),
+        "slam_config": config.model_dump(mode="json"),
+        key: results,
+    }
+    path.write_text(json.dumps(doc, indent=2) + "\n")
 
 
 def _run_blackouts(args: argparse.Namespace, config: SlamConfig) -> int:
@@ -194,12 +199,5 @@ def _run_blackouts(args: argparse.Namespace, config: SlamConfig) -> int:
         print(format_blackout(result))
         results.append(result)
     if args.json:
-        doc = {
-            "command": command_line(),
-            "load_average": list(os.getloadavg()),
-            "cpu_count": os.cpu_count(),
-            "slam_config": config.model_dump(mode="json"),
-            "blackouts": results,
-        }
-        args.json.write_text(json.dumps(doc, indent=2) + "\n")
+        _write_json(args.json, config, "blackouts", results)
     return 0

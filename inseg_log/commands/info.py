@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from inseg_log.commands.progress import print_notes
-from inseg_log.frame_notes import FrameNotes, frame_ranges
+from inseg_log.frame_notes import FrameNotes
 from inseg_log.replayer.reader import Recording
 
 
@@ -57,10 +57,7 @@ def describe(rec: Recording) -> dict[str, Any]:
         "summary": rec.run_summary,
         "frame_timing": _frame_timing(rec),
         # what the stages said about frames (e.g. tracking lost): note -> frame ranges
-        "notes": {
-            note: frame_ranges(frames)
-            for note, frames in FrameNotes.from_metadata(rec.run_summary).items()
-        },
+        "notes": FrameNotes.from_metadata(rec.run_summary).ranges(),
     }
 
 
