@@ -90,6 +90,30 @@ def test_anomalies_are_flat_outliers_and_off_by_default() -> None:
     assert seen >= 3  # on both surfaces over the seeds
 
 
+def test_color_dropout_flattens_the_crop_and_leaves_the_rest_alone() -> None:
+    color, targets, instance = _frame()
+    geometry = np.random.default_rng(5).random((60, 80, 5)).astype(np.float32)
+    base = DomainRandomConfig(p_anomaly=1.0)
+    for seed in range(6):
+        plain = randomize_rgbd(color, targets, instance, geometry, np.random.default_rng(seed),
+                               base, (40, 30))  # fmt: skip
+        # Off (the default), nothing is drawn: a setting that draws and never drops shifts the
+        # random stream, so the shipped recipe's crops stay what they were.
+        drawn = base.model_copy(update={"p_color_dropout": 1e-12})
+        shifted = randomize_rgbd(color, targets, instance, geometry, np.random.default_rng(seed),
+                                 drawn, (40, 30))  # fmt: skip
+        assert not np.array_equal(plain[0], shifted[0])
+        on = base.model_copy(update={"p_color_dropout": 1.0})
+        image, labels, geo = randomize_rgbd(color, targets, instance, geometry,
+                                            np.random.default_rng(seed), on, (40, 30))  # fmt: skip
+        assert image.shape == (30, 40, 3) and image.dtype == np.uint8
+        assert (image == image[0, 0]).all()  # one colour: nothing to see but the geometry
+        assert not (labels == OUTLIER).any()  # no appearance anomaly on a crop without one
+        assert geo is not None and geo.shape == (30, 40, 5)
+    with pytest.raises(ValueError):
+        DomainRandomConfig(p_color_dropout=1.5)
+
+
 def test_randomize_depth_adds_holes_and_keeps_scale() -> None:
     depth = np.full((60, 80), 2.0, np.float32)
     depth[:, 40:] = 3.0

@@ -78,6 +78,10 @@ class DomainRandomConfig(BaseModel):
         0.0, ge=0, le=1, description="Crop gets flat appearance anomalies (targets ``OUTLIER``)."
     )
     anomalies: tuple[int, int] = Field((1, 2), description="Anomalies per such crop (inclusive).")
+    p_color_dropout: float = Field(
+        0.0, ge=0, le=1, description="Crop's colour replaced by its mean colour (modality "
+        "dropout: the network must label it from the geometry alone; no anomalies then)."
+    )
 
 
 class TextureBank:
@@ -458,11 +462,15 @@ def randomize_rgbd(
     if rng.random() >= config.p_rendered:
         color = _retexture(color, instance, config, rng, bank)
         _clutter(color, targets, config, rng, bank, geometry)
-    if config.p_anomaly > 0 and rng.random() < config.p_anomaly:
+    # Drawn only when enabled, so the other settings keep their random stream.
+    drop = config.p_color_dropout > 0 and rng.random() < config.p_color_dropout
+    if not drop and config.p_anomaly > 0 and rng.random() < config.p_anomaly:
         paste_anomalies(color, targets, config, rng, bank)
     color = _lighting(color, config, rng)
     _borders(color, targets, config, rng)
     out = _camera(color, config, rng)
+    if drop:
+        out = np.broadcast_to(out.reshape(-1, 3).mean(0).round().astype(out.dtype), out.shape)
     if config.hflip and rng.random() < 0.5:
         out, targets = out[:, ::-1], targets[:, ::-1]
         if geometry is not None:

@@ -206,6 +206,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--p-anomaly", type=float, default=0.0,
                    help="share of training crops with flat appearance anomalies (outlier "
                    "exposure, augment.OUTLIER)")
+    p.add_argument("--p-color-dropout", type=float, default=0.0,
+                   help="share of training crops whose colour is replaced by its mean "
+                   "(modality dropout; needs geometry inputs)")
     p.add_argument("--oe-weight", type=float, default=0.5,
                    help="weight of the outlier-exposure loss on anomaly pixels")
     p.add_argument("--calibrate-only", action="store_true",
@@ -224,7 +227,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     config = DomainRandomConfig()
-    train_config = DomainRandomConfig(p_rendered=args.p_rendered, p_anomaly=args.p_anomaly)
+    train_config = DomainRandomConfig(p_rendered=args.p_rendered, p_anomaly=args.p_anomaly,
+                                      p_color_dropout=args.p_color_dropout)
     bank = TextureBank.from_folder(args.textures) if args.textures else None
     train_frames = list_frames(args.train)
     val_frames = list_frames(args.val)[:: args.val_stride]
