@@ -6,6 +6,8 @@ zero-copy: the returned array is a read-only view on the message's bytes.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.timestamp_pb2 import Timestamp
@@ -42,7 +44,7 @@ def unpack_array(message: NdArray) -> np.ndarray:
     """Decode an NdArray message to a read-only array view on its bytes (no copy)."""
     dtype = np.dtype(message.dtype)
     shape = tuple(int(n) for n in message.shape)
-    expected = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    expected = math.prod(shape) * dtype.itemsize
     data = message.data  # each access of a bytes field copies it (upb): read it once
     if len(data) != expected:
         raise ValueError(

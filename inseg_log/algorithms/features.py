@@ -132,7 +132,8 @@ def _run_sums(labels: np.ndarray, values: np.ndarray, n_labels: int) -> np.ndarr
 
 
 def _l2_normalise(x: np.ndarray) -> np.ndarray:
-    norm = np.linalg.norm(x, axis=1, keepdims=True)
+    # np.linalg.norm(x, axis=1) of a real array, without its dispatch: the same sums, bit for bit.
+    norm = np.sqrt(np.add.reduce(x * x, axis=1, keepdims=True))
     return np.divide(x, norm, out=np.zeros_like(x), where=norm > 0)
 
 
@@ -413,19 +414,29 @@ class SegmentFeatures:
 
     def _remove_row(self, row: int) -> None:
         last = self._n - 1
-        self._row_of[self._labels[row]] = -1
+        labels = self._labels
+        self._row_of[labels[row]] = -1
+        arrays = (labels, self._cnn_sum, self._geo_sum, self._entropy_sum, self._pixel_count,
+                  self._geo_count)  # fmt: skip  # = _ARRAYS
         if row != last:
-            for name in self._ARRAYS:
-                array = getattr(self, "_" + name)
+            for array in arrays:
                 array[row] = array[last]
-            self._row_of[self._labels[row]] = row
-        for name in self._ARRAYS:
-            getattr(self, "_" + name)[last] = 0
+            self._row_of[labels[row]] = row
+        for array in arrays:
+            array[last] = 0
         self._n = last
 
     def sorted_labels(self) -> np.ndarray:
         """(L,) int64 the labels held, ascending (``table().labels`` without the table)."""
         return np.sort(self._labels[: self._n])
+
+    def means(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Labels (L,) int64 ascending, mean CNN (L, S) and mean GEO (L, G) float32: the
+        ``labels``, ``cnn_mean`` and ``geo_mean`` of :meth:`table` without the rest."""
+        order = np.argsort(self._labels[: self._n], kind="stable")
+        cnn_mean = self._cnn_sum[order] / np.maximum(self._pixel_count[order], 1)[:, None]
+        geo_mean = self._geo_sum[order] / np.maximum(self._geo_count[order], 1)[:, None]
+        return self._labels[order], cnn_mean.astype(np.float32), geo_mean.astype(np.float32)
 
     def table(self) -> SegmentTable:
         """Current per-segment features, labels ascending (see :class:`SegmentTable`)."""

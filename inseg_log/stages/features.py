@@ -17,7 +17,6 @@ from inseg_log.algorithms.features import (
     FeatureConfig,
     FrameFeatureStats,
     SegmentFeatures,
-    SegmentTable,
 )
 from inseg_log.algorithms.shape_cues import CUE_NAMES, reference_frame, shape_cues
 from inseg_log.arrays import header, pack_array, unpack_array
@@ -74,23 +73,22 @@ class FeatureUpdateStage(Stage):
             )
         geo_msg = inputs[DESCRIPTORS]
         geo_labels = unpack_array(geo_msg.labels).astype(np.int64)
-        n = int(max(pooled.labels.max(initial=0), geo_labels.max(initial=0))) + 1
-        geo = np.zeros((n, self.config.geo_dim), np.float32)
-        geo_valid = np.zeros(n, bool)
-        geo[geo_labels] = unpack_array(geo_msg.descriptors)
-        geo_valid[geo_labels] = unpack_array(geo_msg.valid)
         seen = pooled.labels
-        self.store.apply(pooled.stats(pooled.cnn_sum, geo[seen], geo_valid[seen]))
+        geo, geo_valid = _descriptors_of(
+            seen, geo_labels, unpack_array(geo_msg.descriptors), unpack_array(geo_msg.valid),
+            self.config.geo_dim,
+        )  # fmt: skip
+        self.store.apply(pooled.stats(pooled.cnn_sum, geo, geo_valid))
         self.probs.apply(pooled.stats(pooled.prob_sum))
         self._update_shape(geo_msg, geo_labels, pose_matrix(inputs[POSE]))
         live = unpack_array(labels_msg.labels).astype(np.int64)
         for store in self._stores:
             held = store.sorted_labels()
-            for label in held[~np.isin(held, live)].tolist():  # ascending, as before
+            for label in held[~_member(held, live)].tolist():  # ascending, as before
                 store.remove(int(label))
         table = self.store.table()
-        mean_probs = self.probs.table().cnn_mean
-        shape = _rows_of(self.shape.table(), table.labels)
+        _, mean_probs, _ = self.probs.means()
+        shape = _rows_of(*self.shape.means()[::2], table.labels)
         n_elements = int(labels_msg.n_elements)
         return {
             SEGMENTS: SegmentFeaturesMsg(
@@ -154,12 +152,46 @@ class FeatureUpdateStage(Stage):
         self.reference = None if reference is None else np.asarray(reference, np.float64)
 
 
-def _rows_of(table: SegmentTable, labels: np.ndarray) -> np.ndarray:
-    """(L, C) raw geo means of ``table`` for ``labels`` (zero rows for labels it lacks)."""
-    out = np.zeros((labels.size, table.geo_mean.shape[1]), np.float32)
-    _, mine, theirs = np.intersect1d(labels, table.labels, return_indices=True)
-    out[mine] = table.geo_mean[theirs]
+def _rows_of(held: np.ndarray, geo_mean: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(L, C) float32 rows of ``geo_mean`` (rows of the ascending ``held`` labels) for
+    ``labels`` (zero rows for labels not held)."""
+    out = np.zeros((labels.size, geo_mean.shape[1]), np.float32)
+    _, mine, theirs = np.intersect1d(labels, held, return_indices=True)
+    out[mine] = geo_mean[theirs]
     return out
+
+
+def _member(values: np.ndarray, pool: np.ndarray) -> np.ndarray:
+    """(N,) bool: which of the non-negative int ``values`` are in ``pool`` (``np.isin``, by a
+    lookup table instead of a sort: labels are small integers)."""
+    top = int(max(values.max(initial=-1), pool.max(initial=-1)))
+    if top < 0:
+        return np.zeros(values.shape, bool)
+    mark = np.zeros(top + 1, bool)
+    mark[pool[pool >= 0]] = True
+    return mark[values]
+
+
+def _descriptors_of(
+    seen: np.ndarray, labels: np.ndarray, descriptors: np.ndarray, valid: np.ndarray, dim: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """GOOD rows (K, dim) float32 and validity (K,) bool of the ``seen`` labels, from a
+    descriptor message's ``labels`` (M,), ``descriptors`` (M, dim) and ``valid`` (M,); a label
+    without a descriptor gets a zero, invalid row. The last row of a repeated label wins."""
+    if labels.size and np.all(labels[1:] > labels[:-1]) and labels[0] >= 0:
+        at = np.minimum(np.searchsorted(labels, seen), labels.size - 1)
+        hit = labels[at] == seen
+        geo = np.zeros((seen.size, dim), np.float32)
+        geo_valid = np.zeros(seen.size, bool)
+        geo[hit] = descriptors[at[hit]]
+        geo_valid[hit] = valid[at[hit]]
+        return geo, geo_valid
+    n = int(max(seen.max(initial=0), labels.max(initial=0))) + 1
+    dense = np.zeros((n, dim), np.float32)
+    dense_valid = np.zeros(n, bool)
+    dense[labels] = descriptors
+    dense_valid[labels] = valid
+    return dense[seen], dense_valid[seen]
 
 
 _N_CLASSES = 9
