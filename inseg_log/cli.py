@@ -192,7 +192,7 @@ def refuse_output_over_input(args: argparse.Namespace) -> None:
     from pathlib import Path
 
     from inseg_log.errors import SameFileError
-    from inseg_log.recorder.writer import same_file
+    from inseg_log.recorder.writer import partial_path, same_file, staging_is_input
 
     inputs: list[Path] = []
     for name in INPUT_OPTIONS:
@@ -211,13 +211,18 @@ def refuse_output_over_input(args: argparse.Namespace) -> None:
         value = getattr(args, name, None)
         if not isinstance(value, str | Path) or str(value) in ("", "spawn", "serve", "-"):
             continue
+        # A recording is written to X.partial first (recover stages elsewhere: its documented
+        # use is `recover X.partial -o X`).
+        staging = partial_path(Path(value)) if args.command != "recover" else None
         for source in inputs:
+            option = "--" + name.replace("_", "-")
             if same_file(Path(value), source):
-                option = "--" + name.replace("_", "-")
                 raise SameFileError(
                     f"{option} {value} is the input {source}: the output must not be the input "
                     "(inputs are never overwritten, not even with --force)"
                 )
+            if staging is not None and same_file(staging, source):
+                raise SameFileError(f"{option} " + staging_is_input(Path(value), staging, source))
 
 
 def _traceback_if_asked() -> None:

@@ -21,7 +21,13 @@ from mcap.writer import Writer as McapWriter
 from inseg_log.errors import OutputError, os_error_line
 from inseg_log.manifest import FRAME_INDEX_METADATA
 from inseg_log.recorder.scan import ScanState, open_input, scan
-from inseg_log.recorder.writer import INDEX_TOPIC, PROFILE, check_output, open_output
+from inseg_log.recorder.writer import (
+    INDEX_TOPIC,
+    PROFILE,
+    check_output,
+    open_output,
+    temporary_path,
+)
 
 RECOVERY_METADATA = "inseg_log.recovery"
 _FRAME_TOPICS = ("/pipeline/frame", INDEX_TOPIC)
@@ -53,7 +59,10 @@ class RecoveryReport:
 def recover(source: Path, out: Path, force: bool = False) -> RecoveryReport:
     """Copy every intact record of ``source`` into a new indexed MCAP at ``out``."""
     source, out = Path(source), Path(out)
-    check_output(out, force, inputs=[source])
+    # Not out's ".partial": that is where a killed recording of ``out`` waits for this command
+    # (``recover X.partial -o X`` is the documented use), and it may be the source itself.
+    tmp = temporary_path(out)
+    check_output(out, force, inputs=[source], staging=tmp)
     report = RecoveryReport(path=out)
     state = ScanState()
     schema_ids: dict[int, int] = {}
@@ -64,7 +73,6 @@ def recover(source: Path, out: Path, force: bool = False) -> RecoveryReport:
     stamp_to_frame: dict[int, int] = {}
     kept_frames: set[int] = set()
     stream = open_input(source)
-    tmp = out.with_name(out.name + ".partial")
     sink = open_output(tmp)
     try:
         writer = McapWriter(sink, compression=CompressionType.ZSTD)

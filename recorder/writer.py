@@ -49,16 +49,24 @@ def same_file(a: Path, b: Path) -> bool:
         return False
 
 
-def check_output(path: Path, force: bool, inputs: Sequence[Path | str] = ()) -> None:
+def check_output(
+    path: Path, force: bool, inputs: Sequence[Path | str] = (), staging: Path | None = None
+) -> None:
     """Refuse an output that is one of ``inputs`` (always, even with ``force``), a directory, or
-    an existing file unless ``force``; all with one line."""
+    an existing file unless ``force``; all with one line. ``staging`` is the file the output is
+    written to before it is renamed into place (a recording's ``partial_path``): it must not be
+    an input either."""
     path = Path(path)
     for source in inputs:
-        if source is not None and same_file(path, Path(source)):
+        if source is None:
+            continue
+        if same_file(path, Path(source)):
             raise SameFileError(
                 f"{path} is the input {source}: the output must not be the input (inputs are "
                 "never overwritten, not even with --force)"
             )
+        if staging is not None and same_file(Path(staging), Path(source)):
+            raise SameFileError(staging_is_input(path, Path(staging), Path(source)))
     if path.is_dir():
         raise OutputExistsError(f"{path} is a directory; give a file name")
     if path.exists() and not force:
@@ -68,6 +76,14 @@ def check_output(path: Path, force: bool, inputs: Sequence[Path | str] = ()) -> 
         raise OutputError(f"cannot write {path}: {parent} is not a directory")
     if parent.is_dir() and not os.access(parent, os.W_OK | os.X_OK):
         raise OutputError(f"cannot write {path}: permission denied in {parent}")
+
+
+def staging_is_input(path: Path, staging: Path, source: Path) -> str:
+    """The one-line refusal of an output whose staging file is the input ``source``."""
+    return (
+        f"{path} is written through {staging}, which is the input {source}: choose another "
+        "output name (inputs are never overwritten, not even with --force)"
+    )
 
 
 def temporary_path(path: Path) -> Path:

@@ -59,7 +59,7 @@ from inseg_log.pipeline import (
     stage_names,
     timing_topic,
 )
-from inseg_log.recorder.writer import INDEX_TOPIC, RecordingWriter, check_output
+from inseg_log.recorder.writer import INDEX_TOPIC, RecordingWriter, check_output, partial_path
 from inseg_log.registry import known_classes
 from inseg_log.replayer.reader import RecordedMessage, Recording
 from inseg_log.stage import Channel, FrameContext, Record, RunContext, Stage
@@ -414,7 +414,7 @@ class Replayer:
         self.input, self.output = Path(input), Path(output)
         if _same_file(self.input, self.output):
             raise InputError(f"{self.output}: the output must not be the input recording")
-        check_output(self.output, force)
+        check_output(self.output, force, inputs=[self.input], staging=partial_path(self.output))
         self.table = tuple(stage_classes)
         self.frames = FrameRange.parse(frames) if isinstance(frames, str) else frames
         self.overrides = list(overrides)
