@@ -10,8 +10,8 @@ from typing import Any
 import pytest
 
 from inseg_log.errors import SameFileError
-from inseg_log.recorder.recover import recover
 from inseg_log.recorder.record import Recorder
+from inseg_log.recorder.recover import recover
 from inseg_log.replayer.reader import Recording
 from inseg_log.replayer.replay import replay
 
