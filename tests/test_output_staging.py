@@ -32,7 +32,8 @@ def _sha(path: Path) -> str:
 
 def _killed_recording(folder: Path, frames: int = 12) -> tuple[Path, int]:
     """``run.mcap.partial`` as ``kill -9`` leaves it (a finished recording cut short: no
-    summary, the last frames lost), and the frames a recovery of it keeps (counted from a copy elsewhere)."""
+    summary, the last frames lost), and the frames a recovery of it keeps (counted from a
+    recovery into another name)."""
     whole = folder / "whole.mcap"
     Recorder(TinySource(frames), _config("recorder.chunk_size=2000"), whole,
              stage_classes=TABLE).run_all()  # fmt: skip
