@@ -137,8 +137,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not (sys.argv[1:] if argv is None else list(argv)):
         print(first_steps())
         return 0
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    try:  # building the parser imports every command (torch among them): seconds
+        parser = build_parser()
+        args = parser.parse_args(argv)
+    except KeyboardInterrupt:
+        print("inseg-log: interrupted", file=sys.stderr)
+        return 130
     try:
         refuse_output_over_input(args)
         code = args.handler(args)
@@ -187,12 +191,18 @@ SPEC_OPTIONS = ("source", "sources", "data", "data_specs", "val_specs")
 
 
 def refuse_output_over_input(args: argparse.Namespace) -> None:
-    """Every command: an output that is one of its inputs (same file after resolving links) is
-    refused before anything runs, whatever ``--force`` says (SameFileError, exit 2)."""
+    """Every command: an output that is one of its inputs (same file after resolving links), or
+    whose staging ``X.partial`` is, is refused before anything runs, whatever ``--force`` says
+    (SameFileError, exit 2); so is an output that is a folder or lies under a file."""
     from pathlib import Path
 
     from inseg_log.errors import SameFileError
-    from inseg_log.recorder.writer import partial_path, same_file, staging_is_input
+    from inseg_log.recorder.writer import (
+        check_output,
+        partial_path,
+        same_file,
+        staging_is_input,
+    )
 
     inputs: list[Path] = []
     for name in INPUT_OPTIONS:
@@ -223,6 +233,8 @@ def refuse_output_over_input(args: argparse.Namespace) -> None:
                 )
             if staging is not None and same_file(staging, source):
                 raise SameFileError(f"{option} " + staging_is_input(Path(value), staging, source))
+        # A folder, or a path under a file, fails only when written: after the whole run.
+        check_output(Path(value), force=True)
 
 
 def _traceback_if_asked() -> None:

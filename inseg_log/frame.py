@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -17,6 +18,19 @@ class Intrinsics:
     cy: float
     width: int
     height: int
+
+    def __post_init__(self) -> None:
+        # NaN or zero focal lengths used to record junk (exit 0) or divide by zero mid-run.
+        from inseg_log.sources.errors import SourceError
+
+        values = (self.fx, self.fy, self.cx, self.cy)
+        if not all(math.isfinite(v) for v in values) or self.fx <= 0 or self.fy <= 0:
+            raise SourceError(
+                "camera intrinsics must be finite with fx, fy > 0, got "
+                f"fx={self.fx:g} fy={self.fy:g} cx={self.cx:g} cy={self.cy:g}"
+            )
+        if self.width < 1 or self.height < 1:
+            raise SourceError(f"camera image size must be >= 1x1, got {self.width}x{self.height}")
 
     def matrix(self) -> np.ndarray:
         """The 3x3 camera matrix K (float64)."""

@@ -160,6 +160,33 @@ def test_an_unreadable_source_frame_keeps_the_frames_before_it(tmp_path: Path) -
             np.testing.assert_array_equal(unpack_image(m.message), truth[m.frame])
 
 
+class MisfitSource(TinySource):
+    """TinySource whose frame ``bad`` is bad input (a resized colour image, a broken pose)."""
+
+    def __init__(self, bad: int, frames: int = 6) -> None:
+        super().__init__(frames)
+        self.bad = bad
+
+    def __iter__(self):
+        from inseg_log.sources.errors import SourceError
+
+        for frame in super().__iter__():
+            if frame.index == self.bad:
+                raise SourceError(f"seq frame {self.bad}: color is 80x60, expected 32x24")
+            yield frame
+
+
+def test_bad_input_in_mid_sequence_is_bad_input(tmp_path: Path) -> None:
+    """Exit 2 without a class-name prefix, as the same error at the first frame gives."""
+    path = tmp_path / "run.mcap"
+    with pytest.raises(RecordFailedError) as info:
+        _recorder(path, MisfitSource(bad=3)).run_all()
+    assert info.value.exit_code == 2
+    assert str(info.value).startswith("seq frame 3: color is 80x60, expected 32x24; recording")
+    with Recording.open(path) as rec:
+        assert rec.frames == [0, 1, 2]
+
+
 @pytest.mark.parametrize("existing", [False, True])
 def test_a_source_failing_at_its_first_frame_writes_nothing(tmp_path: Path, existing: bool) -> None:
     path = tmp_path / "run.mcap"

@@ -110,3 +110,27 @@ def test_cli_recover_into_the_partials_own_name(tmp_path: Path, cli) -> None:
     assert result.returncode in (0, 3), result.stderr  # 3: frames were lost, as they were
     assert f"{kept} frames" in result.stdout, result.stdout
     assert _sha(partial) == before
+
+
+@pytest.mark.parametrize(
+    "command, code, words",
+    [
+        (["train", "--rooms", "1", "--frames", "2", "-o", "{d}", "--force"], 2, "is a directory"),
+        (["train", "--rooms", "1", "--frames", "2", "-o", "{f}/t.pt"], 1, "is not a directory"),
+        (["bench-slam", "synthetic:seed=1", "--frames", "2", "--json", "{f}/j.json"], 1,
+         "is not a directory"),
+    ],
+)  # fmt: skip
+def test_an_output_that_cannot_be_written_is_refused_before_the_run(
+    tmp_path: Path, cli, command: list[str], code: int, words: str
+) -> None:
+    """These used to run to the end (a whole training) and then fail with an internal error."""
+    folder, file = tmp_path / "d", tmp_path / "f"
+    folder.mkdir()
+    file.write_text("mine")
+    result = cli(*[a.format(d=folder, f=file) for a in command])
+    assert result.returncode == code, result.stderr
+    assert result.stderr.strip().count("\n") == 0 and words in result.stderr
+    assert "internal error" not in result.stderr and "Traceback" not in result.stderr
+    assert file.read_text() == "mine" and not any(folder.iterdir())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d", "f"]  # no resume file, nothing

@@ -105,12 +105,12 @@ def _resolve(specs: list[str], tmp: Path, rooms: int, frames: int, what: str) ->
 
 
 def run(args: argparse.Namespace) -> int:
+    from inseg_log.recorder.writer import check_output
     from inseg_log.training.resume import resume_path
     from inseg_log.training.train import TrainConfig, train
 
     resume_file = resume_path(args.output)
-    if args.output.exists() and not args.force:
-        raise OutputExistsError(f"{args.output} exists; pass --force to overwrite it")
+    check_output(args.output, args.force)  # before hours of training, not after
     if args.resume and not resume_file.is_file():
         raise InputError(f"nothing to resume: {resume_file} does not exist")
     if resume_file.is_file() and not args.resume:

@@ -166,15 +166,18 @@ def read_intrinsics_file(path: Path, native_width: int, native_height: int) -> I
                 rows.append([float(v) for v in line.replace(",", " ").split()])
             except ValueError:
                 raise SourceError(f"{path}: not a camera file (line {line!r})") from None
-    if len(rows) == 3 and all(len(r) == 3 for r in rows):
-        k = np.array(rows)
-        return Intrinsics(k[0, 0], k[1, 1], k[0, 2], k[1, 2], native_width, native_height)
-    if rows and len(rows[0]) >= 4:
-        fx, fy, cx, cy = rows[0][:4]
-        width, height = native_width, native_height
-        if len(rows) > 1 and len(rows[1]) == 2:
-            width, height = int(rows[1][0]), int(rows[1][1])
-        return Intrinsics(fx, fy, cx, cy, width, height)
+    try:
+        if len(rows) == 3 and all(len(r) == 3 for r in rows):
+            k = np.array(rows)
+            return Intrinsics(k[0, 0], k[1, 1], k[0, 2], k[1, 2], native_width, native_height)
+        if rows and len(rows[0]) >= 4:
+            fx, fy, cx, cy = rows[0][:4]
+            width, height = native_width, native_height
+            if len(rows) > 1 and len(rows[1]) == 2:
+                width, height = int(rows[1][0]), int(rows[1][1])
+            return Intrinsics(fx, fy, cx, cy, width, height)
+    except SourceError as exc:
+        raise SourceError(f"{path}: {exc}") from None
     raise SourceError(f"{path}: expected a 3x3 matrix or 'fx fy cx cy' on the first line")
 
 

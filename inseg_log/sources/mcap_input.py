@@ -33,6 +33,7 @@ Any unreadable, truncated or non-MCAP file raises ``SourceError`` with a one-lin
 from __future__ import annotations
 
 import contextlib
+import math
 import struct
 from collections import Counter
 from collections.abc import Iterable, Iterator
@@ -531,10 +532,13 @@ class _McapSource(IndexedFileSource):
             break
         else:
             raise SourceError(f"{self.path}: camera info topic {self.info_topic} has no messages")
-        if len(k) != 9 or k[0] <= 0 or k[4] <= 0:
+        if len(k) != 9 or not all(math.isfinite(v) for v in k) or k[0] <= 0 or k[4] <= 0:
             raise SourceError(f"{self.path}: {self.info_topic} has an invalid K {list(k)}")
         self.intrinsics_source = self.info_topic
-        native = Intrinsics(k[0], k[4], k[2], k[5], info_w or width, info_h or height)
+        try:
+            native = Intrinsics(k[0], k[4], k[2], k[5], info_w or width, info_h or height)
+        except SourceError as exc:
+            raise SourceError(f"{self.path}: {self.info_topic}: {exc}") from None
         return fit_intrinsics(native, width, height, where)
 
     # ------------------------------------------------------------------ poses
