@@ -50,6 +50,7 @@ from inseg_log.pipeline import (
 )
 from inseg_log.recorder.writer import RecordingWriter
 from inseg_log.schemas.inseg.v1.pipeline_pb2 import FrameStatus
+from inseg_log.sources.errors import SourceError
 from inseg_log.stage import FrameContext, RunContext, Stage
 
 
@@ -469,6 +470,8 @@ class Recorder:
         """Keep what was recorded after ``failure``, then raise RecordFailedError."""
         reason = _one_line(failure)
         code = failure.exit_code if isinstance(failure, InsegError) else 1
+        if isinstance(failure, SourceError):  # bad input, as when the first frame fails
+            code = 2
         self.summary.failed = reason
         if self._queue and self.writer.broken is None:
             with suppress(Exception):
@@ -643,7 +646,7 @@ def _one_line(exc: BaseException) -> str:
 
         return os_error_line(exc)
     text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-    if isinstance(exc, InsegError):
+    if isinstance(exc, InsegError | SourceError):  # one-line messages that name the file
         return text or type(exc).__name__
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader, make_reader
 from mcap.records import Schema
@@ -316,11 +317,18 @@ class Recording:
         for schema, channel, message in self._iter_raw(topics, start_ns, end_ns):
             if wanted is not None and message.sequence not in wanted:
                 continue
+            try:
+                decoded = self.decode(schema, message.data)
+            except DecodeError:  # intact bytes (the CRC holds) that are not that message type
+                raise RecordingError(
+                    f"{self.path}: {channel.topic} frame {message.sequence}: the message does "
+                    f"not decode as {schema.name if schema else 'its schema'} (corrupt data)"
+                ) from None
             yield RecordedMessage(
                 topic=channel.topic,
                 frame=message.sequence,
                 log_time_ns=message.log_time,
-                message=self.decode(schema, message.data),
+                message=decoded,
                 data=message.data,
             )
 

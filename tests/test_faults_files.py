@@ -208,3 +208,43 @@ def test_replay_never_copies_a_damaged_chunk_on(tmp_path: Path) -> None:
     assert not (tmp_path / "out.mcap").exists()
     replay(rec, tmp_path / "ok.mcap", "accum", stage_classes=REPLAY_TABLE)  # intact: fine
     assert check_file(tmp_path / "ok.mcap").ok
+
+
+def _with_undecodable_message(src: Path, dst: Path, topic: str, frame: int) -> None:
+    """A copy of ``src`` with one message of ``topic`` replaced by bytes that are not that
+    message type, the file otherwise intact (valid CRCs: another tool's bad rewrite)."""
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader, writer = make_reader(f), Writer(g)
+        writer.start()
+        summary = reader.get_summary()
+        schemas = {sid: writer.register_schema(s.name, s.encoding, s.data)
+                   for sid, s in summary.schemas.items()}  # fmt: skip
+        channels = {cid: writer.register_channel(c.topic, c.message_encoding,
+                                                 schemas[c.schema_id], c.metadata)
+                    for cid, c in summary.channels.items()}  # fmt: skip
+        for record in reader.iter_metadata():
+            writer.add_metadata(record.name, record.metadata)
+        for _, channel, message in reader.iter_messages():
+            data = message.data
+            if channel.topic == topic and message.sequence == frame:
+                data = b"\xff" * 40
+            writer.add_message(channels[channel.id], message.log_time, data,
+                               message.publish_time, message.sequence)  # fmt: skip
+        writer.finish()
+
+
+def test_an_undecodable_message_is_named_not_an_internal_error(
+    recording: Path, tmp_path: Path, cli
+) -> None:
+    bad = tmp_path / "bad.mcap"
+    _with_undecodable_message(recording, bad, "/pipeline/frame", 2)
+    before = _sha(bad)
+    with Recording.open(bad) as rec, pytest.raises(RecordingError) as info:
+        list(rec.messages(["/pipeline/frame"]))
+    message = str(info.value)
+    assert "/pipeline/frame frame 2" in message and "inseg.v1.FrameStatus" in message
+    result = cli("info", str(bad))
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip().count("\n") == 0 and "internal error" not in result.stderr
+    assert "/pipeline/frame frame 2: the message does not decode" in result.stderr
+    assert _sha(bad) == before
