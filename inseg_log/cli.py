@@ -217,15 +217,21 @@ def refuse_output_over_input(args: argparse.Namespace) -> None:
                     item = None
             if isinstance(item, str | Path) and str(item):
                 inputs.append(Path(item))
+    written: dict[Path, str] = {}
     for name in OUTPUT_OPTIONS:
         value = getattr(args, name, None)
         if not isinstance(value, str | Path) or str(value) in ("", "spawn", "serve", "-"):
             continue
+        option = "--" + name.replace("_", "-")
+        for other_path, other in written.items():  # e.g. record -o X --rerun X lost the .rrd
+            if same_file(Path(value), other_path):
+                raise SameFileError(f"{other} and {option} are the same file {value}: one would "
+                                    "overwrite the other")
+        written[Path(value)] = option
         # A recording is written to X.partial first (recover stages elsewhere: its documented
         # use is `recover X.partial -o X`).
         staging = partial_path(Path(value)) if args.command != "recover" else None
         for source in inputs:
-            option = "--" + name.replace("_", "-")
             if same_file(Path(value), source):
                 raise SameFileError(
                     f"{option} {value} is the input {source}: the output must not be the input "

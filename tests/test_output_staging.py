@@ -134,3 +134,22 @@ def test_an_output_that_cannot_be_written_is_refused_before_the_run(
     assert "internal error" not in result.stderr and "Traceback" not in result.stderr
     assert file.read_text() == "mine" and not any(folder.iterdir())
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d", "f"]  # no resume file, nothing
+
+
+@pytest.mark.parametrize(
+    "command, first, second",
+    [
+        (["record", "synthetic:frames=2", "--no-progress", "-o", "{x}", "--rerun", "{x}"],
+         "--output", "--rerun"),
+        (["eval", "run.mcap", "--json", "{x}", "--markdown", "{x}"], "--json", "--markdown"),
+    ],
+)  # fmt: skip
+def test_two_outputs_of_one_command_must_differ(
+    tmp_path: Path, cli, command: list[str], first: str, second: str
+) -> None:
+    """`record -o X --rerun X` wrote the .rrd and then replaced it by the MCAP, silently."""
+    target = tmp_path / "x.out"
+    result = cli(*[a.format(x=target) for a in command])
+    assert result.returncode == 2, result.stderr
+    assert f"{first} and {second} are the same file" in result.stderr
+    assert result.stderr.strip().count("\n") == 0 and not target.exists()
