@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from pydantic import ValidationError
 
@@ -186,6 +187,8 @@ INPUT_OPTIONS = (
     "recording", "file", "input", "a", "b", "depth_only", "config", "source", "sources",
     "init", "data", "data_specs", "val_specs",
 )  # fmt: skip
+#: Commands whose ``--output`` is a recording, written to ``X.partial`` until it is complete.
+RECORDING_COMMANDS = ("record", "replay", "demo")
 #: Input options whose values are source specs (kind:PATH[,options]), not plain paths.
 SPEC_OPTIONS = ("source", "sources", "data", "data_specs", "val_specs")
 
@@ -223,14 +226,17 @@ def refuse_output_over_input(args: argparse.Namespace) -> None:
         if not isinstance(value, str | Path) or str(value) in ("", "spawn", "serve", "-"):
             continue
         option = "--" + name.replace("_", "-")
+        if _special_file(Path(value)):  # /dev/stdout, /dev/null, a pipe: nothing to lose
+            continue
         for other_path, other in written.items():  # e.g. record -o X --rerun X lost the .rrd
             if same_file(Path(value), other_path):
                 raise SameFileError(f"{other} and {option} are the same file {value}: one would "
                                     "overwrite the other")
         written[Path(value)] = option
         # A recording is written to X.partial first (recover stages elsewhere: its documented
-        # use is `recover X.partial -o X`).
-        staging = partial_path(Path(value)) if args.command != "recover" else None
+        # use is `recover X.partial -o X`; other outputs are written to hidden temporary names).
+        staged = name == "output" and args.command in RECORDING_COMMANDS
+        staging = partial_path(Path(value)) if staged else None
         for source in inputs:
             if same_file(Path(value), source):
                 raise SameFileError(
@@ -241,6 +247,14 @@ def refuse_output_over_input(args: argparse.Namespace) -> None:
                 raise SameFileError(f"{option} " + staging_is_input(Path(value), staging, source))
         # A folder, or a path under a file, fails only when written: after the whole run.
         check_output(Path(value), force=True)
+
+
+def _special_file(path: Path) -> bool:
+    """A path that exists and is neither a regular file nor a folder (a device, a pipe)."""
+    try:
+        return path.exists() and not path.is_file() and not path.is_dir()
+    except OSError:
+        return False
 
 
 def _traceback_if_asked() -> None:

@@ -45,3 +45,11 @@ def test_member_equals_isin() -> None:
         values = np.sort(rng.integers(0, 300, rng.integers(0, 50)))
         pool = rng.integers(0, 400, rng.integers(0, 50))
         np.testing.assert_array_equal(_member(values, pool), np.isin(values, pool))
+
+
+def test_descriptor_arrays_that_disagree_are_refused() -> None:
+    labels = np.array([1, 4, 9])
+    with pytest.raises(ValueError, match="descriptors"):
+        _descriptors_of(labels, labels, np.zeros((2, 5), np.float32), np.ones(3, bool), 5)
+    with pytest.raises(ValueError, match="valid"):
+        _descriptors_of(labels, labels, np.zeros((3, 5), np.float32), np.ones(2, bool), 5)

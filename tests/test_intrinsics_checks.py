@@ -35,11 +35,14 @@ def test_valid_intrinsics_still_scale() -> None:
     assert (k.fx, k.fy, k.cx, k.cy, k.width, k.height) == (25.0, 25.5, 15.5, 11.5, 32, 24)
 
 
-@pytest.mark.parametrize("text", ["nan 0 31.5\n0 nan 23.5\n0 0 1\n", "0 0 31.5 23.5\n"])
+@pytest.mark.parametrize(
+    "text", ["nan 0 31.5\n0 nan 23.5\n0 0 1\n", "0 0 31.5 23.5\n", "50 50 31.5 23.5\nnan inf\n"]
+)
 def test_a_camera_file_with_bad_values_is_named(tmp_path: Path, text: str) -> None:
     path = tmp_path / "camera-intrinsics.txt"
     path.write_text(text)
-    with pytest.raises(SourceError, match=r"camera-intrinsics\.txt: camera intrinsics must be"):
+    expected = r"camera-intrinsics\.txt: (camera intrinsics|image size) must be"
+    with pytest.raises(SourceError, match=expected):
         read_intrinsics_file(path, 64, 48)
 
 

@@ -153,3 +153,16 @@ def test_two_outputs_of_one_command_must_differ(
     assert result.returncode == 2, result.stderr
     assert f"{first} and {second} are the same file" in result.stderr
     assert result.stderr.strip().count("\n") == 0 and not target.exists()
+
+
+def test_devices_and_non_recording_outputs_are_not_refused(tmp_path: Path, cli) -> None:
+    """Review of the checks above: /dev/null twice is not "the same file" to protect, and only a
+    recording's --output is written through X.partial (export's --ply is not)."""
+    result = cli("eval", str(tmp_path / "none.mcap"), "--json", "/dev/null", "--markdown",
+                 "/dev/null")  # fmt: skip
+    assert result.returncode == 2 and "same file" not in result.stderr, result.stderr
+    partial = tmp_path / "x.mcap.partial"
+    partial.write_bytes(b"not a recording")
+    result = cli("export", str(partial), "--ply", str(tmp_path / "x.mcap"))
+    assert result.returncode == 2 and "written through" not in result.stderr, result.stderr
+    assert partial.read_bytes() == b"not a recording"

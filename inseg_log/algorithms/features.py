@@ -282,6 +282,7 @@ class SegmentFeatures:
     """
 
     _ARRAYS = ("labels", "cnn_sum", "geo_sum", "entropy_sum", "pixel_count", "geo_count")
+    _FIELDS = tuple("_" + name for name in _ARRAYS)
 
     def __init__(self, config: FeatureConfig | None = None) -> None:
         self.config = config or FeatureConfig()
@@ -416,8 +417,7 @@ class SegmentFeatures:
         last = self._n - 1
         labels = self._labels
         self._row_of[labels[row]] = -1
-        arrays = (labels, self._cnn_sum, self._geo_sum, self._entropy_sum, self._pixel_count,
-                  self._geo_count)  # fmt: skip  # = _ARRAYS
+        arrays = [getattr(self, name) for name in self._FIELDS]
         if row != last:
             for array in arrays:
                 array[row] = array[last]

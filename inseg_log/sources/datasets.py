@@ -174,6 +174,8 @@ def read_intrinsics_file(path: Path, native_width: int, native_height: int) -> I
             fx, fy, cx, cy = rows[0][:4]
             width, height = native_width, native_height
             if len(rows) > 1 and len(rows[1]) == 2:
+                if not all(np.isfinite(rows[1])):
+                    raise SourceError(f"image size must be finite, got {rows[1]}")
                 width, height = int(rows[1][0]), int(rows[1][1])
             return Intrinsics(fx, fy, cx, cy, width, height)
     except SourceError as exc:

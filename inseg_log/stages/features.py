@@ -177,7 +177,16 @@ def _descriptors_of(
 ) -> tuple[np.ndarray, np.ndarray]:
     """GOOD rows (K, dim) float32 and validity (K,) bool of the ``seen`` labels, from a
     descriptor message's ``labels`` (M,), ``descriptors`` (M, dim) and ``valid`` (M,); a label
-    without a descriptor gets a zero, invalid row. The last row of a repeated label wins."""
+    without a descriptor gets a zero, invalid row. The last row of a repeated label wins.
+
+    Raises:
+        ValueError: when the message's arrays disagree on the number of descriptors or ``dim``.
+    """
+    if descriptors.shape != (labels.size, dim) or valid.shape != (labels.size,):
+        raise ValueError(
+            f"{DESCRIPTORS}: {labels.size} labels, descriptors {descriptors.shape} and valid "
+            f"{valid.shape}; expected ({labels.size}, {dim}) and ({labels.size},)"
+        )
     if labels.size and np.all(labels[1:] > labels[:-1]) and labels[0] >= 0:
         at = np.minimum(np.searchsorted(labels, seen), labels.size - 1)
         hit = labels[at] == seen
