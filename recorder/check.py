@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mcap.records import Channel, Message
+from mcap.records import Channel, Message, Schema
 
 from inseg_log.recorder.scan import ScanState, open_input, scan
 
@@ -22,10 +22,13 @@ class CheckReport:
     #: Channels of an inseg-log recording holding other message types than this version records
     #: there (intact bytes, but no command can read them; ``recover`` cannot fix that).
     wrong_types: list[str] = field(default_factory=list)
+    #: Messages of a known protobuf type whose intact bytes do not decode as it (one line per
+    #: channel: the first such frame and how many).
+    undecodable: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
-        return not self.problems and not self.wrong_types
+        return not self.problems and not self.wrong_types and not self.undecodable
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -37,6 +40,7 @@ class CheckReport:
             "ok": self.ok,
             "problems": self.problems,
             "wrong_types": self.wrong_types,
+            "undecodable": self.undecodable,
         }
 
 
@@ -44,24 +48,39 @@ def check_file(path: Path) -> CheckReport:
     """Read all of ``path``; the report lists every damaged part (empty when intact).
 
     Checks: chunk CRCs and decompression, the data section CRC, the summary CRC, a footer, and
-    that the summary's message counts match the messages actually read; for an intact inseg-log
-    recording also that every channel holds the message type this version records there.
+    that the summary's message counts match the messages actually read; that every message of
+    a protobuf type this version knows decodes as it; for an intact inseg-log recording also
+    that every channel holds the message type this version records there.
     """
     path = Path(path)
     report = CheckReport(path=path)
     state = ScanState()
     per_channel: dict[int, int] = {}
-    channel_ids: set[int] = set()
+    channels: dict[int, Channel] = {}
+    schemas: dict[int, Schema] = {}
+    bad: dict[int, tuple[int, int]] = {}  # channel -> (first bad frame, count)
     with open_input(path) as f:
         for event in scan(f, state):
-            if isinstance(event.record, Message):
+            record = event.record
+            if isinstance(record, Message):
                 report.messages += 1
-                per_channel[event.record.channel_id] = (
-                    per_channel.get(event.record.channel_id, 0) + 1
-                )
-            elif isinstance(event.record, Channel):
-                channel_ids.add(event.record.id)
+                per_channel[record.channel_id] = per_channel.get(record.channel_id, 0) + 1
+                if not _decodes(record, channels, schemas):
+                    first, count = bad.get(record.channel_id, (record.sequence, 0))
+                    bad[record.channel_id] = (first, count + 1)
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Schema):
+                schemas[record.id] = record
         summary = _statistics(f)
+    channel_ids = set(channels)
+    for cid, (first, count) in sorted(bad.items()):
+        channel = channels[cid]
+        name = schemas[channel.schema_id].name
+        report.undecodable.append(
+            f"{channel.topic}: {count} message{'s do' if count > 1 else ' does'} not decode as "
+            f"{name} (first: frame {first})"
+        )
     report.bytes = state.size
     report.chunks = state.chunks
     report.channels = len(channel_ids | set(state.summary_channels))
@@ -76,6 +95,27 @@ def check_file(path: Path) -> CheckReport:
     if report.ok:
         report.wrong_types = _wrong_types(path)
     return report
+
+
+def _decodes(message: Message, channels: dict[int, Channel], schemas: dict[int, Schema]) -> bool:
+    """Whether ``message`` decodes as its channel's protobuf type (True when the type is not one
+    this version knows, or the channel or schema was not seen: nothing to check it against)."""
+    from google.protobuf.message import DecodeError
+
+    from inseg_log.registry import known_classes
+
+    channel = channels.get(message.channel_id)
+    schema = schemas.get(channel.schema_id) if channel is not None else None
+    if schema is None or schema.encoding != "protobuf":
+        return True
+    cls = known_classes().get(schema.name)
+    if cls is None:
+        return True
+    try:
+        cls.FromString(message.data)
+    except DecodeError:
+        return False
+    return True
 
 
 def _wrong_types(path: Path) -> list[str]:

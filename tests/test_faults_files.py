@@ -247,4 +247,11 @@ def test_an_undecodable_message_is_named_not_an_internal_error(
     assert result.returncode == 2, result.stderr
     assert result.stderr.strip().count("\n") == 0 and "internal error" not in result.stderr
     assert "/pipeline/frame frame 2: the message does not decode" in result.stderr
+    checked = cli("check", str(bad))  # CRCs hold: only decoding finds it
+    assert checked.returncode == 1, checked.stdout + checked.stderr
+    lines = [ln for ln in checked.stdout.splitlines() if "undecodable:" in ln]
+    assert lines == ["  undecodable: /pipeline/frame: 1 message does not decode as "
+                     "inseg.v1.FrameStatus (first: frame 2)"]  # fmt: skip
+    assert "recover" not in checked.stdout
+    assert cli("check", str(recording)).returncode == 0
     assert _sha(bad) == before

@@ -1,4 +1,5 @@
-"""Check a recording: read every record and verify every CRC (like `mcap doctor`)."""
+"""Check a recording: read every record, verify every CRC and decode every message of a known
+type (like `mcap doctor`)."""
 
 from __future__ import annotations
 
@@ -29,13 +30,17 @@ def run(args: argparse.Namespace) -> int:
             print(f"  damaged: {problem}")
         for line in report.wrong_types:
             print(f"  wrong type: {line}")
+        for line in report.undecodable:
+            print(f"  undecodable: {line}")
         if report.ok:
             print("ok: every CRC checks out, the file is complete")
         elif report.problems:
             print(f"damaged: try `inseg-log recover {args.file} -o FIXED.mcap`")
-        else:
+        elif report.wrong_types:
             print(
                 "intact, but not readable by inseg-log: channels hold other message types than "
                 "it records there"
             )
+        else:
+            print("intact CRCs, but messages that do not decode: rewritten by a faulty tool?")
     return 0 if report.ok else EXIT_DAMAGED
