@@ -197,8 +197,6 @@ def refuse_output_over_input(args: argparse.Namespace) -> None:
     """Every command: an output that is one of its inputs (same file after resolving links), or
     whose staging ``X.partial`` is, is refused before anything runs, whatever ``--force`` says
     (SameFileError, exit 2); so is an output that is a folder or lies under a file."""
-    from pathlib import Path
-
     from inseg_log.errors import SameFileError
     from inseg_log.recorder.writer import (
         check_output,

@@ -7,6 +7,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from inseg_log.sources.errors import SourceError
+
 
 @dataclass(frozen=True)
 class Intrinsics:
@@ -21,8 +23,6 @@ class Intrinsics:
 
     def __post_init__(self) -> None:
         # NaN or zero focal lengths used to record junk (exit 0) or divide by zero mid-run.
-        from inseg_log.sources.errors import SourceError
-
         values = (self.fx, self.fy, self.cx, self.cy)
         if not all(math.isfinite(v) for v in values) or self.fx <= 0 or self.fy <= 0:
             raise SourceError(

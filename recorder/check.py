@@ -6,9 +6,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from google.protobuf.message import DecodeError
 from mcap.records import Channel, Message, Schema
 
 from inseg_log.recorder.scan import ScanState, open_input, scan
+from inseg_log.registry import known_classes
 
 
 @dataclass
@@ -58,6 +60,7 @@ def check_file(path: Path) -> CheckReport:
     per_channel: dict[int, int] = {}
     channels: dict[int, Channel] = {}
     schemas: dict[int, Schema] = {}
+    types: dict[int, type | None] = {}  # channel -> its protobuf class (None: not one we know)
     bad: dict[int, tuple[int, int]] = {}  # channel -> (first bad frame, count)
     with open_input(path) as f:
         for event in scan(f, state):
@@ -65,9 +68,13 @@ def check_file(path: Path) -> CheckReport:
             if isinstance(record, Message):
                 report.messages += 1
                 per_channel[record.channel_id] = per_channel.get(record.channel_id, 0) + 1
-                if not _decodes(record, channels, schemas):
-                    first, count = bad.get(record.channel_id, (record.sequence, 0))
-                    bad[record.channel_id] = (first, count + 1)
+                cid = record.channel_id
+                if cid not in types and cid in channels:
+                    types[cid] = _message_class(channels[cid], schemas)
+                cls = types.get(cid)
+                if cls is not None and not _decodes(cls, record.data):
+                    first, count = bad.get(cid, (record.sequence, 0))
+                    bad[cid] = (first, count + 1)
             elif isinstance(record, Channel):
                 channels[record.id] = record
             elif isinstance(record, Schema):
@@ -97,22 +104,17 @@ def check_file(path: Path) -> CheckReport:
     return report
 
 
-def _decodes(message: Message, channels: dict[int, Channel], schemas: dict[int, Schema]) -> bool:
-    """Whether ``message`` decodes as its channel's protobuf type (True when the type is not one
-    this version knows, or the channel or schema was not seen: nothing to check it against)."""
-    from google.protobuf.message import DecodeError
-
-    from inseg_log.registry import known_classes
-
-    channel = channels.get(message.channel_id)
-    schema = schemas.get(channel.schema_id) if channel is not None else None
+def _message_class(channel: Channel, schemas: dict[int, Schema]) -> type | None:
+    """The protobuf class of ``channel``'s messages, if it is one this version knows."""
+    schema = schemas.get(channel.schema_id)
     if schema is None or schema.encoding != "protobuf":
-        return True
-    cls = known_classes().get(schema.name)
-    if cls is None:
-        return True
+        return None
+    return known_classes().get(schema.name)
+
+
+def _decodes(cls: type, data: bytes) -> bool:
     try:
-        cls.FromString(message.data)
+        cls.FromString(data)  # type: ignore[attr-defined]
     except DecodeError:
         return False
     return True

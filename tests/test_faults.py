@@ -132,16 +132,20 @@ def test_a_crashing_stage_keeps_every_frame_before_it(tmp_path: Path) -> None:
 
 
 class BrokenSource(TinySource):
-    """TinySource whose frame ``bad`` cannot be read (like an unreadable colour file)."""
+    """TinySource whose frame ``bad`` raises ``error(bad)``; by default it cannot be read (like an
+    unreadable colour file)."""
 
-    def __init__(self, bad: int, frames: int = 6) -> None:
+    def __init__(self, bad: int, frames: int = 6, error: Any = None) -> None:
         super().__init__(frames)
         self.bad = bad
+        self.error = error or (
+            lambda i: PermissionError(errno.EACCES, "Permission denied", f"frame-{i}.png")
+        )
 
     def __iter__(self):
         for frame in super().__iter__():
             if frame.index == self.bad:
-                raise PermissionError(errno.EACCES, "Permission denied", f"frame-{self.bad}.png")
+                raise self.error(self.bad)
             yield frame
 
 
@@ -160,27 +164,18 @@ def test_an_unreadable_source_frame_keeps_the_frames_before_it(tmp_path: Path) -
             np.testing.assert_array_equal(unpack_image(m.message), truth[m.frame])
 
 
-class MisfitSource(TinySource):
-    """TinySource whose frame ``bad`` is bad input (a resized colour image, a broken pose)."""
+def _misfit(frame: int) -> Exception:
+    """Bad input in a frame (a resized colour image, a broken pose), as a source reports it."""
+    from inseg_log.sources.errors import SourceError
 
-    def __init__(self, bad: int, frames: int = 6) -> None:
-        super().__init__(frames)
-        self.bad = bad
-
-    def __iter__(self):
-        from inseg_log.sources.errors import SourceError
-
-        for frame in super().__iter__():
-            if frame.index == self.bad:
-                raise SourceError(f"seq frame {self.bad}: color is 80x60, expected 32x24")
-            yield frame
+    return SourceError(f"seq frame {frame}: color is 80x60, expected 32x24")
 
 
 def test_bad_input_in_mid_sequence_is_bad_input(tmp_path: Path) -> None:
     """Exit 2 without a class-name prefix, as the same error at the first frame gives."""
     path = tmp_path / "run.mcap"
     with pytest.raises(RecordFailedError) as info:
-        _recorder(path, MisfitSource(bad=3)).run_all()
+        _recorder(path, BrokenSource(bad=3, error=_misfit)).run_all()
     assert info.value.exit_code == 2
     assert str(info.value).startswith("seq frame 3: color is 80x60, expected 32x24; recording")
     with Recording.open(path) as rec:

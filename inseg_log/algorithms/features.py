@@ -430,22 +430,25 @@ class SegmentFeatures:
         """(L,) int64 the labels held, ascending (``table().labels`` without the table)."""
         return np.sort(self._labels[: self._n])
 
-    def means(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Labels (L,) int64 ascending, mean CNN (L, S) and mean GEO (L, G) float32: the
-        ``labels``, ``cnn_mean`` and ``geo_mean`` of :meth:`table` without the rest."""
+    def _ordered_means(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Row order by ascending label (L,), mean CNN (L, S) and mean GEO (L, G) float64."""
         order = np.argsort(self._labels[: self._n], kind="stable")
         cnn_mean = self._cnn_sum[order] / np.maximum(self._pixel_count[order], 1)[:, None]
         geo_mean = self._geo_sum[order] / np.maximum(self._geo_count[order], 1)[:, None]
+        return order, cnn_mean, geo_mean
+
+    def means(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Labels (L,) int64 ascending, mean CNN (L, S) and mean GEO (L, G) float32: the
+        ``labels``, ``cnn_mean`` and ``geo_mean`` of :meth:`table` without the rest."""
+        order, cnn_mean, geo_mean = self._ordered_means()
         return self._labels[order], cnn_mean.astype(np.float32), geo_mean.astype(np.float32)
 
     def table(self) -> SegmentTable:
         """Current per-segment features, labels ascending (see :class:`SegmentTable`)."""
-        order = np.argsort(self._labels[: self._n], kind="stable")
+        order, cnn_mean, geo_mean = self._ordered_means()
         gamma = self._pixel_count[order]
         omega = self._geo_count[order]
         g = np.maximum(gamma, 1)[:, None]
-        cnn_mean = self._cnn_sum[order] / g
-        geo_mean = self._geo_sum[order] / np.maximum(omega, 1)[:, None]
         return SegmentTable(
             labels=self._labels[order].copy(),
             f_cnn=_l2_normalise(cnn_mean).astype(np.float32),

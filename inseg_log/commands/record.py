@@ -47,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from inseg_log.recorder.record import Recorder
-    from inseg_log.recorder.writer import check_output, partial_path
+    from inseg_log.recorder.writer import check_output
 
     config = config_from_args(args)
     from inseg_log.warmup import start_warmup
@@ -58,10 +58,7 @@ def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.speed) and args.speed > 0):
         raise ConfigError(f"--speed must be a positive number, got {args.speed}")
     _, source_path, _ = parse_spec(args.source)
-    check_output(
-        args.output, args.force, inputs=[source_path] if source_path else [],
-        staging=partial_path(Path(args.output)),
-    )  # fmt: skip
+    check_output(args.output, args.force, inputs=[source_path] if source_path else [])
     source = open_source(
         args.source,
         config.camera.width,

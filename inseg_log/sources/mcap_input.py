@@ -33,7 +33,6 @@ Any unreadable, truncated or non-MCAP file raises ``SourceError`` with a one-lin
 from __future__ import annotations
 
 import contextlib
-import math
 import struct
 from collections import Counter
 from collections.abc import Iterable, Iterator
@@ -532,7 +531,7 @@ class _McapSource(IndexedFileSource):
             break
         else:
             raise SourceError(f"{self.path}: camera info topic {self.info_topic} has no messages")
-        if len(k) != 9 or not all(math.isfinite(v) for v in k) or k[0] <= 0 or k[4] <= 0:
+        if len(k) != 9 or k[0] <= 0 or k[4] <= 0:  # NaN: Intrinsics refuses it below
             raise SourceError(f"{self.path}: {self.info_topic} has an invalid K {list(k)}")
         self.intrinsics_source = self.info_topic
         try:

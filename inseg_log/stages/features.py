@@ -88,7 +88,8 @@ class FeatureUpdateStage(Stage):
                 store.remove(int(label))
         table = self.store.table()
         _, mean_probs, _ = self.probs.means()
-        shape = _rows_of(*self.shape.means()[::2], table.labels)
+        shape_labels, _, shape_means = self.shape.means()
+        shape = _rows_of(shape_labels, shape_means, table.labels)
         n_elements = int(labels_msg.n_elements)
         return {
             SEGMENTS: SegmentFeaturesMsg(
@@ -187,20 +188,18 @@ def _descriptors_of(
             f"{DESCRIPTORS}: {labels.size} labels, descriptors {descriptors.shape} and valid "
             f"{valid.shape}; expected ({labels.size}, {dim}) and ({labels.size},)"
         )
-    if labels.size and np.all(labels[1:] > labels[:-1]) and labels[0] >= 0:
-        at = np.minimum(np.searchsorted(labels, seen), labels.size - 1)
-        hit = labels[at] == seen
-        geo = np.zeros((seen.size, dim), np.float32)
-        geo_valid = np.zeros(seen.size, bool)
-        geo[hit] = descriptors[at[hit]]
-        geo_valid[hit] = valid[at[hit]]
-        return geo, geo_valid
-    n = int(max(seen.max(initial=0), labels.max(initial=0))) + 1
-    dense = np.zeros((n, dim), np.float32)
-    dense_valid = np.zeros(n, bool)
-    dense[labels] = descriptors
-    dense_valid[labels] = valid
-    return dense[seen], dense_valid[seen]
-
+    order = np.argsort(labels, kind="stable")  # already ascending, as GOOD writes them
+    ordered = labels[order]
+    last = np.ones(ordered.size, bool)  # of a repeated label, its last row in the message
+    last[:-1] = ordered[1:] != ordered[:-1]
+    keys, rows = ordered[last], order[last]
+    geo = np.zeros((seen.size, dim), np.float32)
+    geo_valid = np.zeros(seen.size, bool)
+    if keys.size:
+        at = np.minimum(np.searchsorted(keys, seen), keys.size - 1)
+        hit = keys[at] == seen
+        geo[hit] = descriptors[rows[at[hit]]]
+        geo_valid[hit] = valid[rows[at[hit]]]
+    return geo, geo_valid
 
 _N_CLASSES = 9
